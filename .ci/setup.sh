@@ -1,0 +1,89 @@
+#!/usr/bin/env bash
+# Idempotent set-up: system Vulkan (lavapipe) when missing, .venv/, CPU torch, the package, one cv2.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+VENV=.venv
+TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
+EXTRAS=${EXTRAS:-dev}
+
+log() { printf '[setup] %s\n' "$*"; }
+
+vulkan_ok() {
+    # An NVIDIA driver brings its own Vulkan ICD.
+    if ls /usr/share/vulkan/icd.d/nvidia_icd*.json /etc/vulkan/icd.d/nvidia_icd*.json >/dev/null 2>&1; then
+        return 0
+    fi
+    local v
+    v=$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null || true)
+    [ -n "$v" ] || return 1
+    dpkg-query -W -f='${Version}' libvulkan1 >/dev/null 2>&1 || return 1
+    # lavapipe before Mesa 23 lacks descriptorBindingPartiallyBound, which SAPIEN needs.
+    dpkg --compare-versions "$v" ge 23 || return 1
+}
+
+install_vulkan() {
+    local cmd='echo "deb http://deb.debian.org/debian bookworm-backports main" > /etc/apt/sources.list.d/bookworm-backports.list && apt-get update && apt-get install -y -t bookworm-backports mesa-vulkan-drivers libvulkan1'
+    if vulkan_ok; then
+        log "Vulkan: ok ($(dpkg-query -W -f='mesa-vulkan-drivers ${Version}' mesa-vulkan-drivers 2>/dev/null || echo nvidia))"
+        return 0
+    fi
+    if ! command -v dpkg >/dev/null 2>&1; then
+        log "Vulkan: not a Debian system; install Mesa >= 23 lavapipe (or an NVIDIA driver) yourself. See docs/install.md."
+        return 0
+    fi
+    if [ "$(id -u)" != 0 ]; then
+        log "Vulkan: Mesa >= 23 lavapipe is missing and this is not root. Run as root:"
+        log "  $cmd"
+        exit 1
+    fi
+    log "Vulkan: installing Mesa lavapipe from bookworm-backports"
+    export DEBIAN_FRONTEND=noninteractive
+    if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
+        echo "deb http://deb.debian.org/debian bookworm-backports main" > /etc/apt/sources.list.d/bookworm-backports.list
+    fi
+    apt-get update -q
+    apt-get install -y -q -t bookworm-backports mesa-vulkan-drivers libvulkan1
+    vulkan_ok || { log "Vulkan: install finished but Mesa is still < 23"; exit 1; }
+}
+
+install_vulkan
+
+if [ ! -x "$VENV/bin/python" ]; then
+    log "creating $VENV"
+    "$PY" -m venv "$VENV"
+fi
+PIP="$VENV/bin/python -m pip"
+stamp="$VENV/.contactart-setup"
+want="$(cat pyproject.toml .ci/setup.sh | sha256sum | cut -c1-16) $EXTRAS"
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x "$VENV/bin/contactart" ]; then
+    log "environment up to date ($VENV)"
+    exit 0
+fi
+
+# CPU torch first, so that resolving the package never pulls the CUDA build.
+if ! $VENV/bin/python -c "import torch" >/dev/null 2>&1; then
+    log "installing $TORCH_SPEC"
+    $PIP install -q "$TORCH_SPEC"
+fi
+log "installing contactart-data[$EXTRAS]"
+$PIP install -q -e ".[$EXTRAS]"
+
+# sapien declares opencv-python; opencv-python-headless provides the same cv2 package without GUI libs.
+# Both write into site-packages/cv2, so keep exactly one: drop opencv-python, then restore headless's files.
+if $PIP show -q opencv-python >/dev/null 2>&1; then
+    log "replacing opencv-python (pulled by sapien) with opencv-python-headless"
+    headless=$($VENV/bin/python -c "import importlib.metadata as m; print(m.version('opencv-python-headless'))")
+    $PIP uninstall -q -y opencv-python
+    $PIP install -q --force-reinstall --no-deps "opencv-python-headless==$headless"
+fi
+$VENV/bin/python - <<'PY'
+import importlib.metadata as m
+import cv2, sapien, zarr, icechunk, torch
+owners = [d.metadata["Name"] for d in m.distributions() if d.metadata["Name"].lower().startswith("opencv")]
+assert owners == ["opencv-python-headless"], f"expected only opencv-python-headless, found {owners}"
+assert cv2.StereoSGBM_create is not None
+print(f"[setup] ok: sapien {sapien.__version__}, zarr {zarr.__version__}, icechunk {icechunk.__version__}, "
+      f"torch {torch.__version__}, cv2 {cv2.__version__}")
+PY
+echo "$want" > "$stamp"

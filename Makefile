@@ -1,0 +1,23 @@
+.PHONY: setup test demo lint bench clean
+
+VENV := .venv
+PY := $(VENV)/bin/python
+
+setup:
+	bash .ci/setup.sh
+
+test: setup
+	$(VENV)/bin/ruff check contactart_data tests benchmarks
+	$(PY) -m pytest -q -ra
+
+demo: setup
+	bash .ci/demo.sh
+
+lint: setup
+	$(VENV)/bin/ruff check contactart_data tests benchmarks
+
+bench: setup
+	$(PY) benchmarks/store_bench.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache

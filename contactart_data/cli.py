@@ -1,0 +1,58 @@
+"""The `contactart` command: thin click shells over library functions."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import click
+
+from contactart_data import __version__
+from contactart_data.errors import ContactArtError
+
+# Verb groups that live beside their stage; a verb appears only once its module exists.
+_STAGE_COMMANDS: list[tuple[str, str]] = [
+    ("contactart_data.store.cli", "commands"),
+    ("contactart_data.assets.cli", "commands"),
+    ("contactart_data.hand.cli", "commands"),
+]
+
+
+class _Main(click.Group):
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except ContactArtError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+        except KeyboardInterrupt:
+            click.echo("interrupted; finished work is committed, re-run the same command to resume", err=True)
+            sys.exit(130)
+
+
+@click.group(cls=_Main, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="contactart")
+def main() -> None:
+    """Hand-object interaction datasets from SAPIEN: record, render, label, store, load.
+
+    \b
+    Examples:
+      contactart init data/demo
+      contactart info data/demo
+      contactart log data/demo
+    """
+
+
+def _register() -> None:
+    for module_name, attr in _STAGE_COMMANDS:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name == module_name:
+                continue
+            raise
+        for command in getattr(module, attr):
+            main.add_command(command)
+
+
+_register()

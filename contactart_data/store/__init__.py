@@ -1,0 +1,20 @@
+"""The dataset store: zarr v3 in an icechunk repository, with atomic batch commits and immutable tags."""
+
+from __future__ import annotations
+
+from contactart_data.store.dataset import CATEGORIES, Dataset, EpisodeReader, Version, WriteBatch
+from contactart_data.store.schema import SCHEMA_VERSION, ArraySpec, group_specs
+from contactart_data.store.validate import problems, validate
+
+__all__ = [
+    "CATEGORIES",
+    "SCHEMA_VERSION",
+    "ArraySpec",
+    "Dataset",
+    "EpisodeReader",
+    "Version",
+    "WriteBatch",
+    "group_specs",
+    "problems",
+    "validate",
+]

@@ -1,0 +1,510 @@
+"""A contactart dataset: a zarr v3 hierarchy in an icechunk repository, with immutable versions."""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import re
+import shutil
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import icechunk
+import numcodecs.blosc
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+from contactart_data import __version__
+from contactart_data.errors import SchemaError, StoreError
+from contactart_data.store.schema import (
+    SCHEMA_VERSION,
+    ArraySpec,
+    check_attrs,
+    group_specs,
+    prepare_array,
+)
+
+BRANCH = "main"
+CATEGORIES = ("laptop", "drawer", "safe", "microwave", "trashcan")
+LOCK_NAME = ".contactart-commit.lock"
+TAG_NOTES = ".contactart-tag-messages.json"
+_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+# Image-like arrays are chunked one frame per chunk, with frames grouped into shards to keep file counts
+# down (6.5x fewer files at ~0.9x read speed, benchmarks/store_bench.py); the rest is one chunk per episode.
+_IMAGE_NDIM = 3
+FRAMES_PER_SHARD = 32
+
+icechunk.set_logs_filter("error")
+# One Blosc thread: two were slower than one on ~1 MB image chunks, and DataLoader workers parallelise anyway.
+numcodecs.blosc.set_nthreads(1)
+
+
+def _software() -> dict[str, str]:
+    import sapien
+
+    return {
+        "contactart_data": __version__,
+        "zarr": zarr.__version__,
+        "icechunk": icechunk.__version__,
+        "numpy": np.__version__,
+        "sapien": sapien.__version__,
+    }
+
+
+def default_root_attrs(categories: list[str], split_seed: int, description: str) -> dict[str, Any]:
+    """Root attributes of a new dataset."""
+    return {
+        "format": "contactart-data",
+        "schema_version": SCHEMA_VERSION,
+        "units": {"length": "m", "angle": "rad", "time": "s"},
+        "conventions": {
+            "world": "z up; object canonical frame: see docs/conventions.md",
+            "pose": "[x, y, z, qw, qx, qy, qz], child-to-parent (SAPIEN Pose)",
+            "camera": "OpenCV: x right, y down, z forward; extrinsics map world to camera",
+            "nocs": "part-level, per-part tight box at rest, scaled by its diagonal",
+        },
+        "categories": list(categories),
+        "created_with": {"contactart_data": __version__},
+        "split_seed": int(split_seed),
+        "hand_model": None,
+        "description": description,
+    }
+
+
+def _compressor() -> BloscCodec:
+    # zstd level 3; typesize and shuffle are left to zarr, which sets them from the dtype
+    # (byte shuffle for multi-byte types, bit shuffle for uint8).
+    return BloscCodec(cname="zstd", clevel=3)
+
+
+def _is_image(shape: tuple[int, ...]) -> bool:
+    return len(shape) >= _IMAGE_NDIM and shape[0] > 0 and int(np.prod(shape[1:])) >= 4096
+
+
+def chunk_layout(shape: tuple[int, ...]) -> tuple[tuple[int, ...], tuple[int, ...] | None]:
+    """(chunks, shards) used to store an array of this shape."""
+    if _is_image(shape):
+        return (1, *shape[1:]), (min(shape[0], FRAMES_PER_SHARD), *shape[1:])
+    return tuple(max(1, s) for s in shape), None
+
+
+def _check_name(kind: str, name: str) -> str:
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise StoreError(f"bad {kind} name {name!r}: use letters, digits, '_', '-' and '.' only")
+    return name
+
+
+@dataclass(frozen=True)
+class Version:
+    """One snapshot in a dataset's history."""
+
+    snapshot_id: str
+    message: str
+    written_at: datetime
+    tags: tuple[str, ...]
+
+
+class _CommitLock:
+    """Serialises commits: icechunk's local file system storage is not safe for concurrent commits."""
+
+    def __init__(self, path: Path):
+        self.path = path / LOCK_NAME
+
+    def __enter__(self):
+        self._fh = open(self.path, "a+")
+        fcntl.flock(self._fh, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc):
+        fcntl.flock(self._fh, fcntl.LOCK_UN)
+        self._fh.close()
+
+
+def _open_repo(path: Path) -> icechunk.Repository:
+    if not path.exists():
+        raise StoreError(f"no dataset at {path}: create one with `contactart init {path}`")
+    if not (path / "config.yaml").is_file() and not (path / "refs").is_dir():
+        raise StoreError(f"{path} is not a contactart dataset (no icechunk repository found)")
+    try:
+        return icechunk.Repository.open(icechunk.local_filesystem_storage(str(path)))
+    except icechunk.IcechunkError as exc:
+        raise StoreError(f"corrupt dataset at {path}: {_first_line(exc)}") from exc
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+class EpisodeReader:
+    """Read access to one stored episode: attributes, arrays (cached handles) and views."""
+
+    def __init__(self, group: zarr.Group, episode_id: str):
+        self.group = group
+        self.episode_id = episode_id
+        self.attrs = dict(group.attrs)
+        self._arrays: dict[str, zarr.Array] = {}
+
+    def array(self, name: str) -> zarr.Array:
+        """The zarr array at `name` (e.g. 'sim/qpos' or 'views/0/rgb'); handles are cached."""
+        if name not in self._arrays:
+            try:
+                node = self.group[name]
+            except KeyError:
+                raise StoreError(f"episode {self.episode_id} has no array {name}") from None
+            if not isinstance(node, zarr.Array):
+                raise StoreError(f"episode {self.episode_id}: {name} is a group, not an array")
+            self._arrays[name] = node
+        return self._arrays[name]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.array(name)[...]
+
+    def view_ids(self) -> list[str]:
+        """Names of the rendered views, in numeric order."""
+        if "views" not in self.group:
+            return []
+        return sorted(self.group["views"].group_keys(), key=lambda v: (len(v), v))
+
+    def view_attrs(self, view: str) -> dict[str, Any]:
+        """The camera attributes of one view."""
+        return dict(self.group[f"views/{view}"].attrs)
+
+
+class Dataset:
+    """A contactart dataset opened at one version; `write()` appends episodes as one atomic commit."""
+
+    def __init__(
+        self, path: Path, repo: icechunk.Repository, session: icechunk.Session, ref: str, check: bool = True
+    ):
+        self.path = path
+        self._repo = repo
+        self._session = session
+        self.ref = ref
+        self.snapshot_id: str = session.snapshot_id
+        self.root = zarr.open_group(session.store, mode="r")
+        self.attrs = dict(self.root.attrs)
+        if check:
+            self._check_schema_version()
+
+    # -- opening -----------------------------------------------------------------------------------------
+    @classmethod
+    def create(
+        cls,
+        path: str | os.PathLike,
+        categories: list[str] | tuple[str, ...] = CATEGORIES,
+        split_seed: int = 0,
+        description: str = "",
+    ) -> Dataset:
+        """Create an empty dataset at `path` (which must not exist or be an empty folder)."""
+        path = Path(path)
+        unknown = [c for c in categories if c not in CATEGORIES]
+        if unknown:
+            raise StoreError(f"unknown category {unknown[0]!r}; known: {', '.join(CATEGORIES)}")
+        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+            raise StoreError(f"{path} already exists and is not empty")
+        tmp = path.with_name(f".{path.name}.creating-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            repo = icechunk.Repository.create(icechunk.local_filesystem_storage(str(tmp)))
+            session = repo.writable_session(BRANCH)
+            root = zarr.open_group(session.store, mode="w")
+            attrs = default_root_attrs(list(categories), split_seed, description)
+            attrs["created_with"] = _software()
+            check_attrs(attrs, "root_attrs.schema.json", "/")
+            root.attrs.update(attrs)
+            root.create_group("episodes")
+            root.create_group("assets")
+            session.commit("create dataset")
+            if path.exists():
+                path.rmdir()
+            tmp.rename(path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return cls.open(path)
+
+    @classmethod
+    def open(cls, path: str | os.PathLike, at: str | None = None, check_schema: bool = True) -> Dataset:
+        """Open a dataset read-only at a tag, branch or snapshot id (default: the latest commit)."""
+        path = Path(path)
+        repo = _open_repo(path)
+        try:
+            if at is None or at == BRANCH:
+                session, ref = repo.readonly_session(branch=BRANCH), BRANCH
+            elif at in repo.list_tags():
+                session, ref = repo.readonly_session(tag=at), at
+            elif at in repo.list_branches():
+                session, ref = repo.readonly_session(branch=at), at
+            else:
+                try:
+                    session, ref = repo.readonly_session(snapshot_id=at), at
+                except (icechunk.IcechunkError, ValueError):
+                    raise StoreError(
+                        f"unknown version {at!r} of {path}: not a tag, branch or snapshot id "
+                        f"(list them with `contactart log {path}`)"
+                    ) from None
+        except icechunk.IcechunkError as exc:
+            raise StoreError(f"corrupt dataset at {path}: {_first_line(exc)}") from exc
+        try:
+            return cls(path, repo, session, ref, check=check_schema)
+        except (KeyError, FileNotFoundError, zarr.errors.GroupNotFoundError) as exc:
+            raise StoreError(f"{path} holds no contactart dataset root: {_first_line(exc)}") from exc
+
+    def _check_schema_version(self) -> None:
+        version = self.attrs.get("schema_version")
+        if self.attrs.get("format") != "contactart-data" or not isinstance(version, int):
+            raise StoreError(f"{self.path} is not a contactart dataset (root attribute format/schema_version)")
+        if version > SCHEMA_VERSION:
+            raise StoreError(
+                f"{self.path} has schema_version {version}, newer than this contactart_data "
+                f"{__version__} reads ({SCHEMA_VERSION}); upgrade contactart_data"
+            )
+
+    def __reduce__(self):
+        # Reopen by path and snapshot in the unpickling process: no handle crosses a process boundary.
+        return (Dataset.open, (str(self.path), self.snapshot_id))
+
+    def reopen(self) -> Dataset:
+        """The latest version of the same dataset."""
+        return Dataset.open(self.path)
+
+    # -- reading -------------------------------------------------------------------------------------------
+    @property
+    def categories(self) -> list[str]:
+        """The categories this dataset was created for."""
+        return list(self.attrs["categories"])
+
+    @property
+    def hand_model(self) -> dict[str, Any] | None:
+        """Identity of the hand model whose parameters the episodes hold, or None before the first episode."""
+        return self.attrs.get("hand_model")
+
+    def episode_ids(self) -> list[str]:
+        """All episode ids at this version, sorted."""
+        return sorted(self.root["episodes"].group_keys())
+
+    def has_episode(self, episode_id: str) -> bool:
+        """Whether the episode exists at this version."""
+        return episode_id in self.root["episodes"]
+
+    def episode(self, episode_id: str) -> EpisodeReader:
+        """Read access to one episode."""
+        try:
+            group = self.root[f"episodes/{episode_id}"]
+        except KeyError:
+            raise StoreError(f"no episode {episode_id!r} in {self.path} at {self.ref}") from None
+        return EpisodeReader(group, episode_id)
+
+    def episodes(self) -> Iterator[EpisodeReader]:
+        """Iterate over all episodes at this version."""
+        for eid in self.episode_ids():
+            yield self.episode(eid)
+
+    def tags(self) -> dict[str, str]:
+        """Tag name to snapshot id."""
+        return {t: self._repo.lookup_tag(t) for t in sorted(self._repo.list_tags())}
+
+    def log(self) -> list[Version]:
+        """The history that leads to this version, newest first."""
+        by_snapshot: dict[str, list[str]] = {}
+        for name, sid in self.tags().items():
+            by_snapshot.setdefault(sid, []).append(name)
+        return [
+            Version(s.id, s.message, s.written_at, tuple(by_snapshot.get(s.id, ())))
+            for s in self._repo.ancestry(snapshot_id=self.snapshot_id)
+        ]
+
+    def size_bytes(self) -> int:
+        """Bytes on disk of the whole repository, all versions included."""
+        return sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
+
+    def info(self) -> dict[str, Any]:
+        """A summary: categories, episodes, frames, views, QA, size and versions."""
+        per_category: dict[str, int] = {}
+        qa_reasons: dict[str, int] = {}
+        frames = views = failed = 0
+        for ep in self.episodes():
+            per_category[ep.attrs["category"]] = per_category.get(ep.attrs["category"], 0) + 1
+            frames += int(ep.attrs["n_frames"])
+            views += len(ep.view_ids())
+            if not ep.attrs["qa"]["passed"]:
+                failed += 1
+                for reason in ep.attrs["qa"]["reasons"]:
+                    qa_reasons[reason] = qa_reasons.get(reason, 0) + 1
+        return {
+            "path": str(self.path),
+            "version": self.ref,
+            "snapshot_id": self.snapshot_id,
+            "schema_version": self.attrs["schema_version"],
+            "categories": self.categories,
+            "episodes": sum(per_category.values()),
+            "episodes_per_category": per_category,
+            "frames": frames,
+            "views": views,
+            "qa_failed": failed,
+            "qa_reasons": qa_reasons,
+            "hand_model": self.hand_model,
+            "size_bytes": self.size_bytes(),
+            "tags": self.tags(),
+            "snapshots": len(self.log()),
+        }
+
+    # -- writing -------------------------------------------------------------------------------------------
+    def tag(self, name: str, message: str | None = None, at: str | None = None) -> str:
+        """Create an immutable tag at `at` (default: the latest commit); returns its snapshot id."""
+        _check_name("tag", name)
+        if name in self._repo.list_tags():
+            raise StoreError(f"tag {name!r} already exists at {self._repo.lookup_tag(name)} (tags are immutable)")
+        snapshot = Dataset.open(self.path, at=at).snapshot_id
+        with _CommitLock(self.path):
+            self._repo.create_tag(name, snapshot)
+            if message:
+                # icechunk 1.1 tags carry no message; keep it beside the repository, keyed by the tag.
+                notes = self.tag_messages()
+                notes[name] = message
+                tmp = self.path / f"{TAG_NOTES}.tmp"
+                tmp.write_text(json.dumps(notes, indent=1, sort_keys=True))
+                tmp.replace(self.path / TAG_NOTES)
+        return snapshot
+
+    def tag_messages(self) -> dict[str, str]:
+        """Messages given with `tag --message`, by tag name."""
+        path = self.path / TAG_NOTES
+        return json.loads(path.read_text()) if path.is_file() else {}
+
+    def set_hand_model(self, identity: dict[str, Any]) -> None:
+        """Record the hand model that produced the dataset; refuse to mix two models in one dataset."""
+        with _CommitLock(self.path):
+            session = self._repo.writable_session(BRANCH)
+            root = zarr.open_group(session.store, mode="r+")
+            current = root.attrs.get("hand_model")
+            if current is not None:
+                if current.get("sha256") != identity.get("sha256"):
+                    raise StoreError(
+                        f"{self.path} holds episodes of hand model {current.get('name')} "
+                        f"({current.get('sha256', '')[:12]}); refusing to add {identity.get('name')} "
+                        f"({identity.get('sha256', '')[:12]}): vertices of two models must not mix"
+                    )
+                return
+            attrs = dict(root.attrs)
+            attrs["hand_model"] = dict(identity)
+            check_attrs(attrs, "root_attrs.schema.json", "/")
+            root.attrs["hand_model"] = dict(identity)
+            session.commit(f"hand model {identity.get('name')}")
+        self.attrs["hand_model"] = dict(identity)
+
+    @contextlib.contextmanager
+    def write(self, message: str) -> Iterator[WriteBatch]:
+        """Open a batch; everything added in the `with` block becomes visible in one commit, or not at all."""
+        batch = WriteBatch(self, self._repo.writable_session(BRANCH))
+        try:
+            yield batch
+        except BaseException:
+            batch.session.discard_changes()
+            raise
+        batch.commit(message)
+
+
+class WriteBatch:
+    """Episodes and views added to one writable session, committed together."""
+
+    def __init__(self, dataset: Dataset, session: icechunk.Session):
+        self.dataset = dataset
+        self.session = session
+        self.root = zarr.open_group(session.store, mode="r+")
+        self.added: list[str] = []
+        self.snapshot_id: str | None = None
+
+    def has_episode(self, episode_id: str) -> bool:
+        """Whether the episode exists at the branch tip this batch started from, or in the batch."""
+        return episode_id in self.root["episodes"]
+
+    def add_episode(self, episode_id: str, attrs: dict[str, Any], arrays: dict[str, Any]) -> bool:
+        """Add one episode; returns False (and writes nothing) when it already exists."""
+        _check_name("episode", episode_id)
+        if self.has_episode(episode_id):
+            return False
+        attrs = {**attrs, "episode_id": episode_id}
+        where = f"episodes/{episode_id}"
+        check_attrs(attrs, "episode_attrs.schema.json", where)
+        if attrs["category"] not in self.dataset.categories:
+            raise StoreError(
+                f"{where}: category {attrs['category']!r} is not one of this dataset's {self.dataset.categories}"
+            )
+        spec = group_specs()["episode"]
+        prepared = _prepare_group(spec.arrays, arrays, where, {"T": int(attrs["n_frames"])})
+        group = self.root.create_group(where)
+        _write_arrays(group, prepared)
+        group.attrs.update(attrs)
+        self.added.append(episode_id)
+        return True
+
+    def add_view(self, episode_id: str, view: str, attrs: dict[str, Any], arrays: dict[str, Any]) -> bool:
+        """Add one rendered view to an episode; returns False when the view already exists."""
+        _check_name("view", view)
+        where = f"episodes/{episode_id}"
+        if not self.has_episode(episode_id):
+            raise StoreError(f"no episode {episode_id!r} to add view {view} to")
+        group = self.root[where]
+        if "views" in group and view in group["views"]:
+            return False
+        check_attrs(attrs, "view_attrs.schema.json", f"{where}/views/{view}")
+        dims = {"T": int(group.attrs["n_frames"]), "Hpx": int(attrs["height"]), "Wpx": int(attrs["width"])}
+        prepared = _prepare_group(group_specs()["view"].arrays, arrays, f"{where}/views/{view}", dims)
+        view_group = self.root.create_group(f"{where}/views/{view}")
+        _write_arrays(view_group, prepared)
+        view_group.attrs.update(attrs)
+        return True
+
+    def commit(self, message: str) -> str | None:
+        """Commit under the dataset's commit lock, rebasing onto commits made meanwhile by other writers."""
+        if not self.session.has_uncommitted_changes:
+            return None
+        with _CommitLock(self.dataset.path):
+            for attempt in range(5):
+                try:
+                    self.snapshot_id = self.session.commit(message, rebase_with=icechunk.ConflictDetector())
+                    return self.snapshot_id
+                except icechunk.ConflictError:
+                    time.sleep(0.05 * (attempt + 1))
+                except icechunk.RebaseFailedError as exc:
+                    raise StoreError(
+                        f"another writer added the same episodes meanwhile ({_first_line(exc)}); re-run to resume"
+                    ) from exc
+        raise StoreError(f"could not commit to {self.dataset.path} after 5 attempts")
+
+
+def _prepare_group(
+    specs: dict[str, ArraySpec], arrays: dict[str, Any], where: str, dims: dict[str, int]
+) -> dict[str, np.ndarray]:
+    unknown = sorted(set(arrays) - set(specs))
+    if unknown:
+        raise SchemaError(f"{where}/{unknown[0]}: not an array of the schema (schemas/arrays.json)")
+    missing = [name for name, s in specs.items() if s.required and name not in arrays]
+    if missing:
+        raise SchemaError(f"{where}/{missing[0]}: required array missing")
+    return {name: prepare_array(specs[name], arrays[name], dims, f"{where}/{name}") for name in sorted(arrays)}
+
+
+def _write_arrays(group: zarr.Group, arrays: dict[str, np.ndarray]) -> None:
+    for name, arr in arrays.items():
+        chunks, shards = chunk_layout(arr.shape)
+        out = group.create_array(
+            name,
+            shape=arr.shape,
+            dtype=arr.dtype,
+            chunks=chunks,
+            shards=shards,
+            compressors=[_compressor()],
+            fill_value=0,
+        )
+        if arr.size:
+            out[...] = arr
