@@ -48,8 +48,8 @@ def _register() -> None:
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
-            if exc.name == module_name:
-                continue
+            if exc.name and (module_name == exc.name or module_name.startswith(exc.name + ".")):
+                continue  # the stage is not there: its verbs are not offered
             raise
         for command in getattr(module, attr):
             main.add_command(command)
