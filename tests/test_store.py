@@ -289,3 +289,23 @@ def test_create_refuses_existing_folder(tmp_path):
         Dataset.create(tmp_path / "full")
     assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
     assert os.listdir(tmp_path) == ["full"]
+
+
+def test_assets_travel_with_the_dataset(tmp_path):
+    src = tmp_path / "asset"
+    (src / "meshes").mkdir(parents=True)
+    (src / "object.urdf").write_text("<robot name='x'/>")
+    (src / "meshes" / "base.obj").write_bytes(b"v 0 0 0\n" * 100)
+    meta = {"asset_id": "laptop-0001", "category": "laptop"}
+    ds = Dataset.create(tmp_path / "ds")
+    with ds.write("asset") as batch:
+        assert batch.add_asset("laptop-0001", src, meta)
+        assert not batch.add_asset("laptop-0001", src, meta)
+    ds = ds.reopen()
+    assert ds.asset_ids() == ["laptop-0001"]
+    assert ds.asset_meta("laptop-0001") == meta
+    out = ds.export_asset("laptop-0001", tmp_path / "unpacked")
+    assert (out / "object.urdf").read_text() == "<robot name='x'/>"
+    assert (out / "meshes" / "base.obj").read_bytes() == b"v 0 0 0\n" * 100
+    with pytest.raises(StoreError, match="no asset 'nope'"):
+        ds.export_asset("nope", tmp_path / "unpacked")

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import hashlib
+import io
 import json
 import os
 import re
 import shutil
+import tarfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -308,6 +311,40 @@ class Dataset:
         for eid in self.episode_ids():
             yield self.episode(eid)
 
+    def asset_ids(self) -> list[str]:
+        """Ids of the assets stored with the dataset, sorted."""
+        return sorted(self.root["assets"].group_keys()) if "assets" in self.root else []
+
+    def asset_meta(self, asset_id: str) -> dict[str, Any]:
+        """The stored metadata (meta.json contents) of one asset."""
+        return dict(self._asset_group(asset_id).attrs)["meta"]
+
+    def export_asset(self, asset_id: str, dest: str | os.PathLike) -> Path:
+        """Unpack a stored asset folder (URDF, meshes, meta.json) into `dest/<asset_id>`; returns that folder."""
+        group = self._asset_group(asset_id)
+        out = Path(dest) / asset_id
+        digest = group.attrs["sha256"]
+        if (out / ".contactart-asset").is_file() and (out / ".contactart-asset").read_text() == digest:
+            return out  # already unpacked from the same content
+        blob = group["bundle"][...].tobytes()
+        if hashlib.sha256(blob).hexdigest() != digest:
+            raise StoreError(f"asset {asset_id} in {self.path} is corrupt (content hash mismatch)")
+        tmp = Path(dest) / f".{asset_id}.unpacking-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        with tarfile.open(fileobj=io.BytesIO(blob), mode="r") as tar:
+            tar.extractall(tmp, filter="data")
+        (tmp / ".contactart-asset").write_text(digest)
+        shutil.rmtree(out, ignore_errors=True)
+        tmp.rename(out)
+        return out
+
+    def _asset_group(self, asset_id: str) -> zarr.Group:
+        try:
+            return self.root[f"assets/{asset_id}"]
+        except KeyError:
+            raise StoreError(f"no asset {asset_id!r} stored in {self.path} at {self.ref}") from None
+
     def tags(self) -> dict[str, str]:
         """Tag name to snapshot id."""
         return {t: self._repo.lookup_tag(t) for t in sorted(self._repo.list_tags())}
@@ -447,6 +484,19 @@ class WriteBatch:
         self.added.append(episode_id)
         return True
 
+    def add_asset(self, asset_id: str, folder: str | os.PathLike, meta: dict[str, Any]) -> bool:
+        """Store an asset folder (URDF, meshes, metadata) with the dataset; False when already stored."""
+        _check_name("asset", asset_id)
+        if asset_id in self.root["assets"]:
+            return False
+        blob = pack_folder(Path(folder))
+        group = self.root.create_group(f"assets/{asset_id}")
+        arr = np.frombuffer(blob, dtype=np.uint8)
+        group.create_array("bundle", shape=arr.shape, dtype=arr.dtype, chunks=(max(1, arr.size),),
+                           compressors=[_compressor()], fill_value=0)[...] = arr
+        group.attrs.update({"meta": meta, "sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob)})
+        return True
+
     def add_view(self, episode_id: str, view: str, attrs: dict[str, Any], arrays: dict[str, Any]) -> bool:
         """Add one rendered view to an episode; returns False when the view already exists."""
         _check_name("view", view)
@@ -480,6 +530,21 @@ class WriteBatch:
                         f"another writer added the same episodes meanwhile ({_first_line(exc)}); re-run to resume"
                     ) from exc
         raise StoreError(f"could not commit to {self.dataset.path} after 5 attempts")
+
+
+def pack_folder(folder: Path) -> bytes:
+    """A deterministic tar of a folder: sorted names, zero times and ids, so equal folders give equal bytes."""
+    if not folder.is_dir():
+        raise StoreError(f"asset folder not found: {folder}")
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w", format=tarfile.PAX_FORMAT) as tar:
+        for path in sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith(".")):
+            info = tarfile.TarInfo(path.relative_to(folder).as_posix())
+            info.size = path.stat().st_size
+            info.mode = 0o644
+            with open(path, "rb") as fh:
+                tar.addfile(info, fh)
+    return buf.getvalue()
 
 
 def _prepare_group(
