@@ -1,0 +1,130 @@
+"""`contactart assets ...`: generate procedural instances, import PartNet-Mobility objects, list asset folders."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from contactart_data.assets.meta import CATEGORIES, list_assets
+from contactart_data.assets.partnet import import_partnet
+from contactart_data.assets.procedural import generate_instance
+
+
+@click.group()
+def assets() -> None:
+    """Articulated object assets: procedural categories and PartNet-Mobility import.
+
+    \b
+    Examples:
+      contactart assets generate --category laptop --count 16 --seed 0 --out data/assets
+      contactart assets import ../shared/data/partnet_mobility/7310 --out data/assets
+      contactart assets list data/assets
+    """
+
+
+@assets.command()
+@click.option("--category", required=True, type=click.Choice(CATEGORIES), help="Object category.")
+@click.option(
+    "--count", default=16, show_default=True, type=click.IntRange(min=1), help="Number of instances."
+)
+@click.option(
+    "--seed",
+    default=0,
+    show_default=True,
+    type=click.IntRange(min=0),
+    help="First seed; seeds are seed..seed+count-1.",
+)
+@click.option(
+    "--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path), help="Output folder."
+)
+def generate(category: str, count: int, seed: int, out_dir: Path) -> None:
+    """Write COUNT seeded instances of CATEGORY, one folder each (<category>-<seed>).
+
+    The same seed always gives byte-identical files; an existing instance folder is replaced.
+
+    \b
+    Examples:
+      contactart assets generate --category laptop --count 16 --seed 0 --out data/assets
+      contactart assets generate --category drawer --count 4 --seed 100 --out data/assets
+    """
+    with Progress(transient=True) as progress:
+        task = progress.add_task(f"generating {category}", total=count)
+        for s in range(seed, seed + count):
+            generate_instance(category, s, out_dir)
+            progress.advance(task)
+    click.echo(f"wrote {count} {category} instances (seeds {seed}..{seed + count - 1}) to {out_dir}")
+
+
+@assets.command("import")
+@click.argument("paths", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option(
+    "--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path), help="Output folder."
+)
+@click.option(
+    "--category",
+    type=click.Choice(CATEGORIES),
+    default=None,
+    help="Category for all PATHS, overriding meta.json model_cat (needed for unknown ones).",
+)
+@click.option(
+    "--scale",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Factor from PartNet units to metres [default: per-category size].",
+)
+def import_cmd(paths: tuple[Path, ...], out_dir: Path, category: str | None, scale: float | None) -> None:
+    """Import PartNet-Mobility object folders (mobility.urdf, textured_objs/, semantics.txt, meta.json).
+
+    Each becomes <category>-pm<id> in the canonical frame (+z up, +x front, metres), with its meshes copied.
+
+    \b
+    Examples:
+      contactart assets import ../shared/data/partnet_mobility/10211 --out data/assets
+      contactart assets import ../shared/data/partnet_mobility/* --out data/assets
+      contactart assets import my_objects/12345 --category safe --out data/assets
+    """
+    written = []
+    with Progress(transient=True) as progress:
+        task = progress.add_task("importing", total=len(paths))
+        for path in paths:
+            written.append(import_partnet(path, out_dir, category=category, scale=scale))
+            progress.advance(task)
+    for folder in written:
+        click.echo(f"wrote {folder}")
+
+
+@assets.command("list")
+@click.argument("root", type=click.Path(path_type=Path))
+def list_cmd(root: Path) -> None:
+    """Show a table of the assets under ROOT: category, id, source, parts and joints.
+
+    \b
+    Examples:
+      contactart assets list data/assets
+    """
+    metas = list_assets(root)
+    if not metas:
+        click.echo(f"no assets (folders with meta.json) in {root}", err=True)
+        return
+    table = Table("category", "id", "source", "parts", "joints", title=f"{len(metas)} assets in {root}")
+    for meta in metas:
+        parts = ", ".join(f"{p['link']}:{p['role']}" for p in meta["parts"])
+        joints = ", ".join(
+            f"{p['joint']['name']}:{p['joint']['type']}"
+            + (
+                f"[{p['joint']['limits'][0]:.3g},{p['joint']['limits'][1]:.3g}]"
+                if p["joint"]["limits"]
+                else ""
+            )
+            for p in meta["parts"]
+            if p["joint"] and p["joint"]["type"] != "fixed"
+        )
+        table.add_row(meta["category"], meta["id"], meta["source"]["kind"], parts, joints)
+    Console().print(table)
+
+
+commands = [assets]

@@ -1,0 +1,117 @@
+"""Seeded procedural instances: parameters -> parts -> URDF, OBJ/MTL meshes, box collisions and meta.json."""
+
+from __future__ import annotations
+
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from contactart_data.assets.categories import GENERATORS, Spec, joint_origin, recentre
+from contactart_data.assets.mesh import bounds, mtl_text, obj_text
+from contactart_data.assets.meta import (
+    CATEGORIES,
+    META_FILE,
+    URDF_FILE,
+    describe,
+    meta_text,
+    staged_dir,
+    target_dict,
+)
+from contactart_data.assets.urdf import Geom, Joint, Link, Robot, link_poses, urdf_text
+from contactart_data.conventions.frames import make_pose
+from contactart_data.errors import AssetError
+
+GENERATOR_VERSION = 1
+
+
+def check_category(category: str) -> str:
+    """Return `category` if it is one of the five, else raise AssetError listing them."""
+    if category not in CATEGORIES:
+        raise AssetError(f"unknown category {category!r} (expected one of: {', '.join(CATEGORIES)})")
+    return category
+
+
+def instance_id(category: str, seed: int) -> str:
+    """Folder name and id of a procedural instance, e.g. 'laptop-0003'."""
+    return f"{category}-{seed:04d}"
+
+
+def sample_params(category: str, seed: int) -> dict:
+    """The shape parameters of instance `seed` of `category` (independent streams per category)."""
+    sample, _ = GENERATORS[check_category(category)]
+    if int(seed) < 0:
+        raise AssetError(f"seed must be >= 0, got {seed}")
+    rng = np.random.default_rng([zlib.crc32(category.encode()), int(seed)])
+    return sample(rng)
+
+
+def build_spec(category: str, params: dict) -> Spec:
+    """Parts and joints of an instance, with the origin at the bottom centre of its rest box."""
+    _, build = GENERATORS[check_category(category)]
+    return recentre(build(params))
+
+
+def spec_robot(spec: Spec, name: str) -> Robot:
+    """URDF model of a spec: one OBJ visual per link, one box collision per prim."""
+    links = []
+    for part in spec.parts:
+        visuals = [Geom("mesh", np.eye(4), np.ones(3), f"meshes/{part.name}.obj", part.name)]
+        collisions = []
+        for prim in part.prims:
+            lo, hi = bounds([prim])
+            collisions.append(Geom("box", make_pose(translation=(lo + hi) / 2), hi - lo))
+        links.append(Link(part.name, visuals, collisions))
+    joints = [
+        Joint(
+            j.name,
+            j.type,
+            j.parent,
+            j.child,
+            joint_origin(j),
+            np.asarray(j.axis, dtype=np.float64),
+            j.lower,
+            j.upper,
+        )
+        for j in spec.joints
+    ]
+    return Robot(name, links, joints)
+
+
+def generate_instance(category: str, seed: int, out_dir: str | Path) -> Path:
+    """Write instance `seed` of `category` to out_dir/<category>-<seed>/ and return that folder."""
+    params = sample_params(category, seed)
+    spec = build_spec(category, params)
+    asset_id = instance_id(category, seed)
+    robot = spec_robot(spec, asset_id)
+    final = Path(out_dir) / asset_id
+    with staged_dir(final) as tmp:
+        (tmp / "meshes").mkdir()
+        (tmp / "meshes" / "materials.mtl").write_text(mtl_text(spec.materials))
+        for part in spec.parts:
+            (tmp / "meshes" / f"{part.name}.obj").write_text(obj_text(part.prims, "materials.mtl"))
+        (tmp / URDF_FILE).write_text(urdf_text(robot))
+        rest = link_poses(robot)
+        targets = {}
+        for part in spec.parts:
+            if part.target is not None:
+                kind, prim, approach = part.target
+                lo, hi = bounds([prim]) + rest[part.name][:3, 3]
+                targets[part.name] = target_dict(kind, (lo + hi) / 2, hi - lo, approach)
+        meta = describe(
+            robot,
+            tmp,
+            asset_id=asset_id,
+            category=category,
+            source={
+                "kind": "procedural",
+                "generator": category,
+                "version": GENERATOR_VERSION,
+                "seed": int(seed),
+                "params": params,
+            },
+            roles={part.name: part.role for part in spec.parts},
+            targets=targets,
+        )
+        (tmp / META_FILE).write_text(meta_text(meta))
+    return final
