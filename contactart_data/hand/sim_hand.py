@@ -1,0 +1,303 @@
+"""SimHand: the active hand model as a PD-driven SAPIEN articulation whose state reads back as exact MANO parameters.
+
+Kinematics (matches HandLayer's forward kinematics link for link):
+    base (fixed at the world origin)
+      -> root_tx, root_ty, root_tz   prismatic along world x, y, z (the wrist joint's world position)
+      -> root_rx, root_ry, root_rz   revolute about x, y, z: R_global = Rx @ Ry @ Rz
+      = palm link (frame at the wrist joint, axes = R_global)
+    each finger joint j (MANO order), child of its MANO parent p, placed at J_j - J_p in the parent link's frame:
+      -> {j}_x, {j}_y, {j}_z         revolute: R_j = Rx(a) @ Ry(b) @ Rz(c), limits from joint_limits(side)
+      = link {j} (frame at joint j, axes = chain rotation)
+The two intermediate links of each Euler triple are massless-in-spirit helpers (1 g, no colliders). Reading the
+joint angles back and composing the Euler triples gives the 48 axis-angle values whose HandLayer transforms are
+the links' poses: the read-back is exact up to float32.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import sapien
+import torch
+
+from contactart_data.conventions.keypoints import JOINT_NAMES, NUM_JOINTS, PARENTS
+from contactart_data.errors import HandModelError
+from contactart_data.hand.layer import HandLayer
+from contactart_data.hand.limits import joint_limits
+from contactart_data.hand.model import HandModel, load_hand_model
+from contactart_data.hand.rotations import (
+    axis_angle_to_euler_xyz_np,
+    euler_xyz_to_axis_angle_np,
+)
+
+# Joint frames in SAPIEN rotate about their local x axis: these map x onto the hand frame's x, y and z axes.
+_AXIS_POSE = {
+    "x": sapien.Pose(),
+    "y": sapien.Pose(q=[np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]),  # +90 deg about z
+    "z": sapien.Pose(q=[np.cos(np.pi / 4), 0.0, -np.sin(np.pi / 4), 0.0]),  # -90 deg about y
+}
+HAND_COLLISION_ID = 0x4A1D  # g3 "id group" of every hand shape; with g2 bit below, the hand ignores itself
+
+
+@dataclass(frozen=True)
+class DriveGains:
+    """PD gains (force mode): stiffness / damping per joint group, SI units (N/m, N*s/m, N*m/rad, N*m*s/rad)."""
+
+    root_stiffness: float = 3000.0
+    root_damping: float = 120.0
+    root_force_limit: float = 200.0
+    rot_stiffness: float = 60.0
+    rot_damping: float = 2.0
+    rot_force_limit: float = 20.0
+    finger_stiffness: float = 8.0
+    finger_damping: float = 0.08
+    finger_force_limit: float = 5.0
+
+
+def _capsule_pose(start: np.ndarray, end: np.ndarray) -> tuple[sapien.Pose, float]:
+    """Pose (in the link frame, origin at start) placing a capsule's x axis along start->end, and half its length."""
+    d = end - start
+    length = float(np.linalg.norm(d))
+    x = d / length
+    # Rotation taking +x to x: axis x_hat cross x, angle acos(x_hat . x).
+    axis = np.cross([1.0, 0.0, 0.0], x)
+    s, c = np.linalg.norm(axis), x[0]
+    if s < 1e-9:
+        q = [1.0, 0.0, 0.0, 0.0] if c > 0 else [0.0, 0.0, 0.0, 1.0]
+    else:
+        angle = np.arctan2(s, c)
+        axis = axis / s
+        q = [np.cos(angle / 2), *(np.sin(angle / 2) * axis)]
+    return sapien.Pose(p=(0.5 * d).tolist(), q=q), 0.5 * length
+
+
+class SimHand:
+    """A MANO-shaped physical hand in a SAPIEN scene: set_target(pose, trans), step(), read_mano()."""
+
+    def __init__(
+        self,
+        scene: sapien.Scene,
+        model: HandModel | None = None,
+        shape: np.ndarray | None = None,
+        *,
+        gains: DriveGains = DriveGains(),
+        density: float = 1000.0,
+        friction: float = 1.0,
+        name: str = "hand",
+    ):
+        self.scene = scene
+        self.model = model if model is not None else load_hand_model()
+        self.shape = np.zeros(10) if shape is None else np.asarray(shape, dtype=np.float64).reshape(10)
+        self.gains = gains
+        self.limits = joint_limits(self.model.side)
+        self.layer = HandLayer(self.model, dtype=torch.float64)
+        with torch.no_grad():
+            rest = self.layer(
+                torch.zeros(1, 48, dtype=torch.float64), torch.tensor(self.shape[None]), return_vertices=True
+            )
+        self.rest_joints = rest.joints[0].numpy()  # [16, 3]
+        self.rest_keypoints = rest.keypoints[0].numpy()
+        rest_verts = rest.vertices[0].numpy()
+        material = scene.create_physical_material(friction, friction, 0.0)
+        groups = [1, 1, 1 << 15, HAND_COLLISION_ID]
+
+        builder = scene.create_articulation_builder()
+        base = builder.create_link_builder()
+        base.set_name(f"{name}_base")
+        parent = base
+        # 6-DoF root: three prismatic then three revolute joints, helpers in between.
+        for i, (kind, axis) in enumerate(
+            [
+                ("prismatic", "x"),
+                ("prismatic", "y"),
+                ("prismatic", "z"),
+                ("revolute", "x"),
+                ("revolute", "y"),
+                ("revolute", "z"),
+            ]
+        ):
+            link = builder.create_link_builder(parent)
+            link.set_name(
+                f"{name}_root_{'t' if kind == 'prismatic' else 'r'}{axis}" if i < 5 else f"{name}_wrist"
+            )
+            limits = [[-10.0, 10.0]] if kind == "prismatic" else [[-np.inf, np.inf]]
+            link.set_joint_name(f"root_{'t' if kind == 'prismatic' else 'r'}{axis}")
+            link.set_joint_properties(kind, limits, _AXIS_POSE[axis], _AXIS_POSE[axis])
+            if i < 5:
+                link.set_mass_and_inertia(1e-3, sapien.Pose(), [1e-7, 1e-7, 1e-7])
+            parent = link
+        links = {0: parent}
+        labels = np.argmax(self.model.weights, axis=1)
+        # Palm collider: the box around the wrist-dominated vertices, in the wrist frame.
+        palm = rest_verts[labels == 0] - self.rest_joints[0]
+        lo, hi = palm.min(0), palm.max(0)
+        # Stop the box at the knuckle line so that it does not poke out in front of flexed fingers.
+        knuckles = self.rest_joints[[1, 4, 7, 10]].mean(0) - self.rest_joints[0]
+        k = int(np.argmax(np.abs(knuckles)))
+        if knuckles[k] < 0:
+            lo[k] = max(lo[k], knuckles[k])
+        else:
+            hi[k] = min(hi[k], knuckles[k])
+        links[0].add_box_collision(
+            sapien.Pose(p=(0.5 * (lo + hi)).tolist()), (0.5 * (hi - lo)).tolist(), material, density
+        )
+        self.collider_sizes: dict[str, tuple[float, float]] = {"wrist": tuple(float(x) for x in hi - lo)}
+        tip_of = {15: 4, 3: 8, 6: 12, 12: 16, 9: 20}  # distal joint -> fingertip keypoint
+        for j in range(1, NUM_JOINTS):
+            p = PARENTS[j]
+            offset = self.rest_joints[j] - self.rest_joints[p]
+            prev = links[p]
+            for k, axis in enumerate("xyz"):
+                link = builder.create_link_builder(prev)
+                link.set_name(f"{name}_{JOINT_NAMES[j]}" + ("" if axis == "z" else f"_{axis}"))
+                link.set_joint_name(f"{JOINT_NAMES[j]}_{axis}")
+                pose_in_parent = sapien.Pose(
+                    p=offset.tolist() if k == 0 else [0.0, 0.0, 0.0], q=_AXIS_POSE[axis].q
+                )
+                link.set_joint_properties(
+                    "revolute", [self.limits[j, k].tolist()], pose_in_parent, _AXIS_POSE[axis]
+                )
+                if axis != "z":
+                    link.set_mass_and_inertia(1e-3, sapien.Pose(), [1e-7, 1e-7, 1e-7])
+                prev = link
+            links[j] = prev
+            # Capsule along the bone, radius = median distance of this bone's vertices from the bone axis.
+            children = [c for c in range(NUM_JOINTS) if PARENTS[c] == j]
+            start = self.rest_joints[j]
+            stop = self.rest_joints[children[0]] if children else self.rest_keypoints[tip_of[j]]
+            axis_dir = (stop - start) / np.linalg.norm(stop - start)
+            rel = rest_verts[labels == j] - start
+            radial = np.linalg.norm(rel - np.outer(rel @ axis_dir, axis_dir), axis=1)
+            radius = float(np.median(radial)) if len(radial) else 0.008
+            # Inner bones span joint to joint; a distal bone's cap ends on the fingertip vertex.
+            end = stop if children else stop - radius * axis_dir
+            pose, half = _capsule_pose(start, end)
+            links[j].add_capsule_collision(
+                sapien.Pose(p=pose.p, q=pose.q), radius, max(half, 1e-4), material, density
+            )
+            self.collider_sizes[JOINT_NAMES[j]] = (radius, 2.0 * half)
+        for lb in builder.link_builders:
+            lb.collision_groups = groups
+        builder.set_scene(scene)
+        self.articulation = builder.build(fix_root_link=True)
+        self.articulation.set_name(name)
+        for link in self.articulation.links:
+            # Teleoperated hand: the PD drives hold it; gravity would only add sag.
+            link.disable_gravity = True
+        self.joints = {j.name: j for j in self.articulation.active_joints}
+        self.joint_order = [j.name for j in self.articulation.active_joints]
+        self._root_names = ["root_tx", "root_ty", "root_tz", "root_rx", "root_ry", "root_rz"]
+        self._finger_names = [[f"{JOINT_NAMES[j]}_{a}" for a in "xyz"] for j in range(1, NUM_JOINTS)]
+        for jname, joint in self.joints.items():
+            g = self.gains
+            if jname.startswith("root_t"):
+                joint.set_drive_properties(g.root_stiffness, g.root_damping, g.root_force_limit, "force")
+            elif jname.startswith("root_r"):
+                joint.set_drive_properties(g.rot_stiffness, g.rot_damping, g.rot_force_limit, "force")
+            else:
+                joint.set_drive_properties(
+                    g.finger_stiffness, g.finger_damping, g.finger_force_limit, "force"
+                )
+        self.link_by_joint = {
+            j: self.articulation.find_link_by_name(f"{name}_{JOINT_NAMES[j]}") for j in range(1, 16)
+        }
+        self.link_by_joint[0] = self.articulation.find_link_by_name(f"{name}_wrist")
+        self._index = {n: i for i, n in enumerate(self.joint_order)}
+        self.target_qpos = np.zeros(len(self.joint_order))
+        self.set_state(np.zeros(48), np.zeros(3))
+
+    # --- conversions between MANO parameters and joint positions --------------------------------------------
+    def mano_to_qpos(
+        self, pose: np.ndarray, trans: np.ndarray, reference: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Joint positions for (pose[48], trans[3]); finger angles clipped to JOINT_LIMITS, root angles unwrapped."""
+        pose = np.asarray(pose, dtype=np.float64).reshape(-1)
+        trans = np.asarray(trans, dtype=np.float64).reshape(-1)
+        if pose.shape != (48,) or trans.shape != (3,):
+            raise HandModelError(
+                f"SimHand target must be pose[48] and trans[3], got {pose.shape} and {trans.shape}"
+            )
+        euler = axis_angle_to_euler_xyz_np(pose.reshape(16, 3))
+        q = np.zeros(len(self.joint_order))
+        ref = self.qpos() if reference is None else reference
+        for k, n in enumerate(self._root_names[:3]):
+            q[self._index[n]] = trans[k] + self.rest_joints[0, k]
+        for k, n in enumerate(self._root_names[3:]):
+            cur = ref[self._index[n]]
+            q[self._index[n]] = cur + (euler[0, k] - cur + np.pi) % (2 * np.pi) - np.pi
+        clipped = np.clip(euler[1:], self.limits[1:, :, 0], self.limits[1:, :, 1])
+        for j in range(15):
+            for k, n in enumerate(self._finger_names[j]):
+                q[self._index[n]] = clipped[j, k]
+        return q
+
+    def qpos_to_mano(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(pose[48], trans[3]) from joint positions: compose each Euler triple, no approximation."""
+        q = np.asarray(q, dtype=np.float64)
+        euler = np.zeros((16, 3))
+        euler[0] = [q[self._index[n]] for n in self._root_names[3:]]
+        for j in range(15):
+            euler[j + 1] = [q[self._index[n]] for n in self._finger_names[j]]
+        pose = euler_xyz_to_axis_angle_np(euler).reshape(48)
+        trans = np.array([q[self._index[n]] for n in self._root_names[:3]]) - self.rest_joints[0]
+        return pose, trans
+
+    # --- simulation interface ---------------------------------------------------------------------------------
+    def qpos(self) -> np.ndarray:
+        """Current joint positions (float64 copy)."""
+        return np.asarray(self.articulation.get_qpos(), dtype=np.float64)
+
+    def set_state(self, pose: np.ndarray, trans: np.ndarray) -> None:
+        """Teleport the hand to (pose, trans) at rest and make that the drive target."""
+        q = self.mano_to_qpos(pose, trans, reference=np.zeros(len(self.joint_order)))
+        self.articulation.set_qpos(q.astype(np.float32))
+        self.articulation.set_qvel(np.zeros(len(q), dtype=np.float32))
+        self._apply_target(q)
+
+    def set_target(self, pose: np.ndarray, trans: np.ndarray) -> None:
+        """Drive toward MANO (pose[48], trans[3]); the drives act on the following scene steps."""
+        self._apply_target(self.mano_to_qpos(pose, trans))
+
+    def _apply_target(self, q: np.ndarray) -> None:
+        self.target_qpos = q
+        for n, i in self._index.items():
+            self.joints[n].set_drive_target(float(q[i]))
+
+    def step(self, n: int = 1) -> None:
+        """Advance the scene n physics steps (the hand's drives pull toward the last target)."""
+        for _ in range(n):
+            self.scene.step()
+
+    def read_mano(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The physical state as MANO parameters (pose[48], shape[10], trans[3])."""
+        pose, trans = self.qpos_to_mano(self.qpos())
+        return pose, self.shape.copy(), trans
+
+    def link_poses(self) -> np.ndarray:
+        """World transforms [16, 4, 4] of the 16 joint links (palm + 15 finger links), MANO joint order."""
+        return np.stack(
+            [self.link_by_joint[j].entity_pose.to_transformation_matrix() for j in range(NUM_JOINTS)]
+        )
+
+    def layer_transforms(self, pose: np.ndarray, trans: np.ndarray) -> np.ndarray:
+        """HandLayer's joint transforms [16, 4, 4] for (pose, trans) at this hand's shape."""
+        with torch.no_grad():
+            out = self.layer(
+                torch.tensor(np.asarray(pose, dtype=np.float64)[None]),
+                torch.tensor(self.shape[None]),
+                torch.tensor(np.asarray(trans, dtype=np.float64)[None]),
+                return_vertices=False,
+            )
+        return out.transforms[0].numpy()
+
+    def keypoints(self, pose: np.ndarray, trans: np.ndarray) -> np.ndarray:
+        """HandLayer keypoints [21, 3] for (pose, trans) at this hand's shape."""
+        with torch.no_grad():
+            out = self.layer(
+                torch.tensor(np.asarray(pose, dtype=np.float64)[None]),
+                torch.tensor(self.shape[None]),
+                torch.tensor(np.asarray(trans, dtype=np.float64)[None]),
+                return_vertices=False,
+            )
+        return out.keypoints[0].numpy()
