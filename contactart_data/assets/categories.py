@@ -75,26 +75,26 @@ def _box(lo, hi, material: str) -> Prim:
 def handle(
     style: str, face_x: float, cy: float, cz: float, length: float, along: str, standoff: float, thick: float
 ) -> tuple[list[Prim], Prim]:
-    """A handle on a front face at x = face_x: 'bar' (bar on two posts), 'knob' (cylinder) or 'grip' (ledge).
+    """A handle on a front face at x = face_x: 'bar' (bar on two posts), 'knob' (mushroom) or 'grip' (flat pull).
 
     Returns the prims and the grasp region (the bar, knob or ledge)."""
     a = 1 if along == "y" else 2
     if style == "knob":
+        # A mushroom knob: a neck and a wider head, so fingers can hook behind the head.
         radius = min(length / 2, 0.022)
-        depth = standoff + thick
-        size = [depth, 2 * radius, 2 * radius]
-        # Touches the face without overlapping it, so the link mesh stays a set of disjoint closed surfaces.
-        knob = Prim((face_x + depth / 2, cy, cz), (depth, size[1], size[2]), "handle", "cyl", "x")
-        return [knob], knob
-    if style == "grip":
-        depth = max(0.6 * standoff, 0.018)
-        size = [depth + 0.001, thick * 1.5, thick * 1.5]
-        size[a] = length
-        grip = Prim((face_x + depth / 2 - 0.0005, cy, cz), tuple(size), "handle")
-        return [grip], grip
-    bar_size = [thick, thick, thick]
+        neck = Prim((face_x + standoff / 2, cy, cz), (standoff, radius, radius), "handle", "cyl", "x")
+        head = Prim((face_x + standoff + thick / 2, cy, cz), (thick, 2 * radius, 2 * radius), "handle", "cyl", "x")
+        # The two cylinders touch without overlapping, so the link mesh stays a set of disjoint closed surfaces.
+        return [neck, head], head
+    flat = style == "grip"
+    if flat:
+        # A flat pull: a wide, thin plate on two posts, with a finger gap between plate and face.
+        depth, height = max(0.5 * thick, 0.005), max(2.0 * thick, 0.024)
+    else:
+        depth, height = thick, thick
+    bar_size = [depth, height, height]
     bar_size[a] = length
-    bar = Prim((face_x + standoff + thick / 2, cy, cz), tuple(bar_size), "handle")
+    bar = Prim((face_x + standoff + depth / 2, cy, cz), tuple(bar_size), "handle")
     prims = [bar]
     for sign in (-1, 1):
         c = [face_x + standoff / 2 - 0.0005, cy, cz]

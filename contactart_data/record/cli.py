@@ -1,0 +1,55 @@
+"""CLI verb of the record stage."""
+
+from __future__ import annotations
+
+import click
+from rich.console import Console
+from rich.table import Table
+
+from contactart_data.record.stage import OPERATORS, parse_indices, record_dataset
+from contactart_data.store import CATEGORIES
+
+
+@click.command("record")
+@click.argument("dataset", type=click.Path())
+@click.option("--category", required=True, type=click.Choice(CATEGORIES), help="Object category to record.")
+@click.option("--instances", default="0-7", show_default=True, help="Procedural instance indices: 0-7 or 0,2,5.")
+@click.option("--episodes-per-instance", default=4, show_default=True, type=click.IntRange(min=1))
+@click.option("--operator", default="scripted", show_default=True, type=click.Choice(OPERATORS))
+@click.option("--input", "input_path", default=None, help="Trajectory (.npz/.json) or video file for the operator.")
+@click.option("--assets", "assets_dir", default=None, type=click.Path(),
+              help="Record on these asset folders (imported or generated) instead of procedural instances.")
+@click.option("--seed", default=0, show_default=True, help="Dataset seed: instances and episodes derive from it.")
+@click.option("--fps", default=15.0, show_default=True, help="Recording rate (frames per second).")
+@click.option("--sim-hz", default=240.0, show_default=True, help="Physics rate (steps per second).")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1), help="Worker processes.")
+@click.option("--keep-failed", is_flag=True, help="Store episodes that fail QA (flagged) instead of rejecting them.")
+@click.option("--max-attempts", default=3, show_default=True, type=click.IntRange(min=1),
+              help="Tries per episode (next seed each time) before it counts as rejected.")
+def record(dataset, category, instances, episodes_per_instance, operator, input_path, assets_dir, seed, fps,
+           sim_hz, workers, keep_failed, max_attempts) -> None:
+    """Record simulated hand-object episodes into DATASET (created if missing). Re-running resumes.
+
+    \b
+    Examples:
+      contactart record data/demo --category laptop --instances 0-1 --episodes-per-instance 2
+      contactart record data/demo --category drawer --workers 2 --keep-failed
+      contactart record data/demo --category microwave --operator trajectory --input wave.npz
+      contactart record data/pm --category laptop --assets assets/partnet
+    """
+    summary = record_dataset(
+        dataset, category, instances=parse_indices(instances), episodes_per_instance=episodes_per_instance,
+        operator=operator, input_path=input_path, seed=seed, fps=fps, sim_hz=sim_hz, workers=workers,
+        assets_dir=assets_dir, keep_failed=keep_failed, max_attempts=max_attempts,
+    )
+    table = Table(title=f"record {category} -> {dataset}", show_header=False)
+    table.add_row("episodes planned", str(summary.planned))
+    table.add_row("already present (skipped)", str(summary.skipped))
+    table.add_row("written", f"{summary.written} ({summary.passed} passed QA, {summary.kept_failed} kept failed)")
+    table.add_row("rejected", str(summary.rejected))
+    table.add_row("QA failures by reason", ", ".join(f"{k}: {v}" for k, v in sorted(summary.reasons.items())) or "-")
+    table.add_row("real-time factor", f"{summary.realtime_factor:.2f}")
+    Console().print(table)
+
+
+commands = [record]

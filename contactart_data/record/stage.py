@@ -1,0 +1,247 @@
+"""The record stage: many episodes into the store, resumable, one atomic commit per episode."""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing as mp
+import os
+import tempfile
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from contactart_data.errors import ContactArtError
+from contactart_data.record.episode import RecordedEpisode, record_episode
+from contactart_data.record.trajectory import Trajectory, load_trajectory
+from contactart_data.store import Dataset
+
+OPERATORS = ("scripted", "trajectory", "video")
+
+
+def derive_seed(*parts: object) -> int:
+    """A stable 31-bit seed from any parts (dataset seed, category, index...), the same on every machine."""
+    digest = hashlib.sha256("/".join(str(p) for p in parts).encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
+def parse_indices(text: str) -> list[int]:
+    """'0-7' or '0,2,5' or '3' to a sorted list of instance indices."""
+    out: set[int] = set()
+    try:
+        for chunk in text.split(","):
+            chunk = chunk.strip()
+            if "-" in chunk:
+                lo, hi = (int(x) for x in chunk.split("-", 1))
+                if hi < lo:
+                    raise ValueError
+                out.update(range(lo, hi + 1))
+            elif chunk:
+                out.add(int(chunk))
+    except ValueError:
+        raise ContactArtError(f"bad --instances {text!r}: use a range like 0-7 or a list like 0,2,5") from None
+    if not out or min(out) < 0:
+        raise ContactArtError(f"bad --instances {text!r}: indices must be >= 0")
+    return sorted(out)
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One unit of work: an episode of an asset, with its seed and operator."""
+
+    episode_id: str
+    asset_dir: str
+    seed: int
+    operator: str
+    fps: float
+    sim_hz: float
+    max_attempts: int
+    trajectory: Trajectory | None = None
+
+
+@dataclass
+class RecordSummary:
+    """What a record run did."""
+
+    planned: int = 0
+    skipped: int = 0
+    written: int = 0
+    passed: int = 0
+    kept_failed: int = 0
+    rejected: int = 0
+    attempts: int = 0
+    reasons: Counter = field(default_factory=Counter)
+    sim_seconds: float = 0.0
+    wall_seconds: float = 0.0
+
+    @property
+    def realtime_factor(self) -> float:
+        """Simulated seconds per wall second."""
+        return self.sim_seconds / self.wall_seconds if self.wall_seconds else 0.0
+
+
+_HAND_MODEL = None
+
+
+def _hand_model():
+    global _HAND_MODEL
+    if _HAND_MODEL is None:
+        from contactart_data.hand import load_hand_model
+
+        _HAND_MODEL = load_hand_model()
+    return _HAND_MODEL
+
+
+def run_task(task: EpisodeTask) -> tuple[RecordedEpisode, int, Counter]:
+    """Record one episode, retrying with the next seed while QA fails; returns the last try and the count."""
+    from contactart_data.assets import load_asset_meta
+
+    meta = load_asset_meta(task.asset_dir)
+    failures: Counter = Counter()
+    for attempt in range(task.max_attempts):
+        episode = record_episode(
+            Path(task.asset_dir), meta, _hand_model(), task.seed + attempt, operator=task.operator,
+            trajectory=task.trajectory, fps=task.fps, sim_hz=task.sim_hz,
+        )
+        episode.attrs["attempt"] = attempt
+        if not episode.reasons:
+            return episode, attempt + 1, failures
+        failures.update(episode.reasons)
+    return episode, task.max_attempts, failures
+
+
+def _prepare_assets(category: str, instances: list[int] | None, assets_dir: str | None, seed: int,
+                    work: Path) -> list[tuple[str, Path, dict, int | None]]:
+    from contactart_data.assets import generate_instance, list_assets, load_asset_meta
+
+    out = []
+    if assets_dir is not None:
+        metas = [m for m in list_assets(assets_dir) if m["category"] == category]
+        if not metas:
+            raise ContactArtError(f"no {category} assets in {assets_dir} (see `contactart assets list {assets_dir}`)")
+        root = Path(assets_dir)
+        for meta in metas:
+            folder = root if (root / "meta.json").is_file() else root / meta["id"]
+            out.append((meta["id"], folder, meta, None))
+        return out
+    for index in instances or [0]:
+        folder = generate_instance(category, derive_seed(seed, category, "instance", index) % 100_000, work)
+        meta = load_asset_meta(folder)
+        out.append((meta["id"], Path(folder), meta, index))
+    return out
+
+
+def record_dataset(
+    path: str | os.PathLike,
+    category: str,
+    *,
+    instances: list[int] | None = None,
+    episodes_per_instance: int = 4,
+    operator: str = "scripted",
+    input_path: str | None = None,
+    seed: int = 0,
+    fps: float = 15.0,
+    sim_hz: float = 240.0,
+    workers: int = 1,
+    assets_dir: str | None = None,
+    keep_failed: bool = False,
+    max_attempts: int = 3,
+    progress: bool = True,
+) -> RecordSummary:
+    """Record episodes of one category into the dataset at `path` (created if missing); resumes."""
+    from contactart_data.hand import hand_model_identity
+    from contactart_data.store import CATEGORIES
+
+    if category not in CATEGORIES:
+        raise ContactArtError(f"unknown category {category!r}; known: {', '.join(CATEGORIES)}")
+    if operator not in OPERATORS:
+        raise ContactArtError(f"unknown operator {operator!r}; known: {', '.join(OPERATORS)}")
+    if fps <= 0 or sim_hz < fps:
+        raise ContactArtError(f"need 0 < --fps <= --sim-hz, got fps {fps} and sim-hz {sim_hz}")
+    trajectory = None
+    if operator == "trajectory":
+        if input_path is None:
+            raise ContactArtError("--operator trajectory needs --input FILE (.npz or .json)")
+        trajectory = _mano_trajectory(load_trajectory(input_path))
+    elif operator == "video":
+        if input_path is None:
+            raise ContactArtError("--operator video needs --input VIDEO (a file or a camera index)")
+    ds = Dataset.open(path) if Path(path).exists() else Dataset.create(path)
+    if category not in ds.categories:
+        raise ContactArtError(f"dataset {path} was created for {ds.categories}, not {category!r}")
+    ds.set_hand_model(hand_model_identity(_hand_model()))
+    summary = RecordSummary()
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="contactart-assets-") as work:
+        assets = _prepare_assets(category, instances, assets_dir, seed, Path(work))
+        tasks: list[tuple[EpisodeTask, str, Path, dict]] = []
+        for asset_id, folder, meta, _index in assets:
+            if operator == "video":
+                from contactart_data.record.video import video_trajectory
+
+                trajectory = video_trajectory(input_path, meta, fps=fps)[0]
+            for k in range(episodes_per_instance):
+                eid = f"{asset_id}-{operator[:4]}-e{k:03d}"
+                if ds.has_episode(eid):
+                    summary.skipped += 1
+                    continue
+                task = EpisodeTask(eid, str(folder), derive_seed(seed, asset_id, operator, k), operator if
+                                   operator == "scripted" else "trajectory", fps, sim_hz, max_attempts, trajectory)
+                tasks.append((task, asset_id, folder, meta))
+        summary.planned = len(tasks) + summary.skipped
+        _run(ds, tasks, summary, workers, keep_failed, progress)
+    summary.wall_seconds = time.perf_counter() - start
+    return summary
+
+
+def _mano_trajectory(trajectory: Trajectory) -> Trajectory:
+    if trajectory.kind == "mano":
+        return trajectory
+    from contactart_data.hand import fit_to_keypoints
+
+    fit = fit_to_keypoints(trajectory.keypoints)
+    return Trajectory(trajectory.timestamps, fit.pose.astype("float32"), fit.trans.astype("float32"),
+                      fit.shape.astype("float32") if fit.shape.ndim == 1 else None, None, trajectory.frame)
+
+
+def _run(ds: Dataset, tasks, summary: RecordSummary, workers: int, keep_failed: bool, progress: bool) -> None:
+    columns = [TextColumn("[bold]record"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("{task.fields[status]}")]
+    with Progress(*columns, disable=not progress, transient=False) as bar:
+        job = bar.add_task("record", total=len(tasks), status="")
+
+        def done(item, result) -> None:
+            task, asset_id, folder, meta = item
+            episode, attempts, failures = result
+            summary.attempts += attempts
+            summary.reasons.update(failures)
+            summary.sim_seconds += episode.sim_seconds
+            keep = not episode.reasons or keep_failed
+            if keep:
+                with ds.write(f"record {task.episode_id}") as batch:
+                    batch.add_asset(asset_id, folder, meta)
+                    batch.add_episode(task.episode_id, episode.attrs, episode.arrays)
+                summary.written += 1
+                if episode.reasons:
+                    summary.kept_failed += 1
+                else:
+                    summary.passed += 1
+            else:
+                summary.rejected += 1
+            rtf = summary.sim_seconds / max(time.perf_counter() - t0, 1e-9)
+            bar.update(job, advance=1, status=f"passed {summary.passed}  rejected {summary.rejected}  "
+                                             f"kept-failed {summary.kept_failed}  RTF {rtf:.2f}")
+
+        t0 = time.perf_counter()
+        if workers <= 1:
+            for item in tasks:
+                done(item, run_task(item[0]))
+            return
+        # spawn: icechunk hangs in forked children once the parent has used it.
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [(item, pool.submit(run_task, item[0])) for item in tasks]
+            for item, future in futures:
+                done(item, future.result())

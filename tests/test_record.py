@@ -1,0 +1,253 @@
+"""The record stage with real SAPIEN physics: determinism, QA, trajectories, the store, resume."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from contactart_data.assets import generate_instance, load_asset_meta
+from contactart_data.errors import ContactArtError
+from contactart_data.hand import load_hand_model
+from contactart_data.record import qa
+from contactart_data.record.episode import record_episode
+from contactart_data.record.stage import record_dataset
+from contactart_data.record.trajectory import Trajectory, TrajectoryError, load_trajectory, save_trajectory
+from contactart_data.store import Dataset, validate
+
+REPO = Path(__file__).resolve().parents[1]
+EXE = str(REPO / ".venv" / "bin" / "contactart")
+
+
+@pytest.fixture(scope="module")
+def hand_model():
+    return load_hand_model()
+
+
+@pytest.fixture(scope="module")
+def laptop(tmp_path_factory):
+    folder = generate_instance("laptop", 3, tmp_path_factory.mktemp("assets"))
+    return folder, load_asset_meta(folder)
+
+
+@pytest.fixture(scope="module")
+def drawer(tmp_path_factory):
+    folder = generate_instance("drawer", 3, tmp_path_factory.mktemp("assets"))  # four drawers with bars
+    return folder, load_asset_meta(folder)
+
+
+def _opening(ep) -> float:
+    q = ep.arrays["sim/qpos"]
+    lim = np.asarray(ep.attrs["qlimits"])
+    j = ep.attrs["joint_names"].index(ep.attrs["target_joint"])
+    return float((q[:, j].max() - lim[j, 0]) / (lim[j, 1] - lim[j, 0]))
+
+
+def test_same_seed_gives_identical_arrays(laptop, hand_model):
+    folder, meta = laptop
+    a = record_episode(folder, meta, hand_model, 11)
+    b = record_episode(folder, meta, hand_model, 11)
+    assert a.arrays.keys() == b.arrays.keys()
+    for name in a.arrays:
+        assert a.arrays[name].dtype == b.arrays[name].dtype
+        assert np.array_equal(a.arrays[name], b.arrays[name]), name
+    c = record_episode(folder, meta, hand_model, 12)
+    assert not np.array_equal(a.arrays["sim/hand_trans"], c.arrays["sim/hand_trans"])
+
+
+def _rates(episodes) -> dict:
+    passed = [ep for ep in episodes if not ep.reasons]
+    contact = []
+    for ep in passed:
+        has = np.diff(ep.arrays["sim/contact_offsets"]) > 0
+        grasp = int((ep.attrs["operator"]["approach_time"] + ep.attrs["operator"]["close_time"]) * ep.attrs["fps"])
+        contact.append(has[grasp:].mean())
+    return {
+        "pass": len(passed) / len(episodes),
+        "opened": min((_opening(ep) for ep in passed), default=0.0),
+        "contact": min(contact, default=0.0),
+    }
+
+
+@pytest.mark.parametrize("category", ["laptop", "drawer", "safe", "microwave", "trashcan"])
+def test_scripted_success_per_category(category, hand_model, tmp_path):
+    episodes = []
+    for index in range(6):
+        folder = generate_instance(category, index, tmp_path)
+        episodes.append(record_episode(folder, load_asset_meta(folder), hand_model, 1000 + index))
+    rates = _rates(episodes)
+    print(f"{category}: {rates}")
+    assert rates["pass"] >= 0.8, rates  # at least 80% of scripted episodes pass QA
+    assert rates["opened"] >= 0.5, rates  # every passing episode opens its target to half its range
+    assert rates["contact"] >= 0.3, rates  # hand-object contacts in at least 30% of frames after the grasp
+
+
+# Known gap (issue 5 stays open): measured 2026-12-14, pass 0.6 / 0.0 / 0.8 with minimum openings 0.38 / 0 / 0.31.
+# strict: when the scripted operator learns PartNet handles these start passing and must be un-marked.
+_PARTNET_GAP = pytest.mark.xfail(strict=True, reason="scripted operator not yet tuned for PartNet-Mobility handles")
+
+
+@pytest.mark.parametrize(
+    "object_id, category",
+    [
+        pytest.param("10211", "laptop", marks=_PARTNET_GAP),
+        pytest.param("40147", "drawer", marks=_PARTNET_GAP),
+        pytest.param("7310", "microwave", marks=_PARTNET_GAP),
+    ],
+)
+def test_scripted_on_partnet_objects(object_id, category, partnet_dir, hand_model, tmp_path):
+    from contactart_data.assets import import_partnet
+
+    folder = import_partnet(partnet_dir / object_id, tmp_path)
+    meta = load_asset_meta(folder)
+    assert meta["category"] == category
+    episodes = [record_episode(folder, meta, hand_model, 2000 + k) for k in range(5)]
+    rates = _rates(episodes)
+    print(f"partnet {object_id}: {rates}")
+    assert rates["pass"] >= 0.8, rates
+    assert rates["opened"] >= 0.5, rates
+    assert rates["contact"] >= 0.3, rates
+
+
+def _planted(meta, hand_model, folder, poses, trans, target=None):
+    ts = np.arange(len(trans)) / 15.0
+    traj = Trajectory(ts, poses.astype(np.float32), trans.astype(np.float32))
+    return record_episode(folder, meta, hand_model, 0, operator="trajectory", trajectory=traj)
+
+
+def test_qa_flags_hand_inside_object(laptop, hand_model):
+    folder, meta = laptop
+    lo, hi = np.asarray(meta["bbox"]["min"]), np.asarray(meta["bbox"]["max"])
+    centre = (lo + hi) / 2
+    n = 20
+    trans = np.tile(centre - [0.09, 0, 0], (n, 1))  # palm and fingers buried in the closed laptop
+    ep = _planted(meta, hand_model, folder, np.zeros((n, 48)), trans)
+    assert qa.INIT_PENETRATION in ep.reasons
+
+
+def test_qa_flags_trajectory_leaving_workspace(laptop, hand_model):
+    folder, meta = laptop
+    n = 30
+    trans = np.linspace([0.6, 0.0, 0.2], [3.0, 0.0, 0.2], n)
+    ep = _planted(meta, hand_model, folder, np.zeros((n, 48)), trans)
+    assert qa.OUT_OF_BOUNDS in ep.reasons
+    assert qa.NEVER_REACHED in ep.reasons
+
+
+def test_qa_flags_wrong_drawer(drawer, hand_model):
+    folder, meta = drawer
+    # Script a pull on drawer_1 but judge the episode as if drawer_0 were the target.
+    from contactart_data.record import scripted
+
+    params = scripted.sample_params(meta, np.random.default_rng(0))
+    params = scripted.ScriptedParams(**{**params.__dict__, "target_link": "drawer_1", "opening": 0.8})
+    ep = record_episode(folder, meta, hand_model, 0, scripted_params=params)
+    assert _opening(ep) > 0.5, "the planted pull must really move drawer_1"
+    joints = ep.attrs["joint_names"]
+    q = ep.arrays["sim/qpos"]
+    reasons = qa.check_episode(
+        q, np.asarray(ep.attrs["qlimits"]), joints.index("drawer_0_slide"), ep.arrays["sim/hand_keypoints"],
+        (np.asarray(meta["bbox"]["min"]), np.asarray(meta["bbox"]["max"])), ep.arrays["sim/contact_offsets"],
+        ep.arrays["sim/contact_separation"], ep.arrays["sim/contact_links"], {ep.attrs["link_names"].index("drawer_0")},
+    )
+    assert qa.ACCIDENTAL_TOUCH in reasons
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ({"timestamps": [0, 1]}, "missing key 'hand_pose'"),
+        ({"timestamps": [0, 1], "hand_pose": np.zeros((2, 45)), "hand_trans": np.zeros((2, 3))},
+         r"hand_pose has shape \[2, 45\], expected \[2, 48\]"),
+        ({"timestamps": [0, 1], "hand_pose": np.full((2, 48), np.nan), "hand_trans": np.zeros((2, 3))},
+         "hand_pose holds 96 NaN"),
+        ({"timestamps": [0, 1, 1], "keypoints": np.zeros((3, 21, 3))}, "timestamps not increasing at frame 2"),
+        ({"timestamps": [0, 1], "hand_pose": np.zeros((2, 48))}, "missing key 'hand_trans'"),
+    ],
+)
+def test_bad_trajectory_files(tmp_path, content, message):
+    for suffix in (".npz", ".json"):
+        path = tmp_path / f"traj{suffix}"
+        if suffix == ".npz":
+            np.savez(path, **{k: np.asarray(v) for k, v in content.items()})
+        else:
+            path.write_text(json.dumps({k: np.asarray(v).tolist() for k, v in content.items()}).replace("NaN", "NaN"))
+        with pytest.raises(TrajectoryError, match=message):
+            load_trajectory(path)
+
+
+def test_bad_trajectory_leaves_store_unchanged(tmp_path):
+    ds_path = tmp_path / "ds"
+    Dataset.create(ds_path)
+    before = Dataset.open(ds_path).snapshot_id
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, timestamps=[0.0, 0.1], hand_pose=np.zeros((2, 48)), hand_trans=np.full((2, 3), np.inf))
+    res = subprocess.run([EXE, "record", str(ds_path), "--category", "laptop", "--operator", "trajectory",
+                          "--input", str(bad)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2
+    assert "hand_trans holds 6 NaN or infinite values" in res.stderr
+    assert "Traceback" not in res.stderr
+    assert Dataset.open(ds_path).snapshot_id == before
+
+
+def test_trajectory_round_trip_and_replay(tmp_path, laptop, hand_model):
+    folder, meta = laptop
+    ep = record_episode(folder, meta, hand_model, 5)
+    traj = Trajectory(ep.arrays["sim/time"], ep.arrays["sim/hand_pose"], ep.arrays["sim/hand_trans"])
+    for suffix in (".npz", ".json"):
+        save_trajectory(tmp_path / f"t{suffix}", traj)
+        back = load_trajectory(tmp_path / f"t{suffix}")
+        assert np.allclose(back.hand_pose, traj.hand_pose, atol=1e-6)
+    replay = record_episode(folder, meta, hand_model, 0, operator="trajectory", trajectory=traj)
+    err = np.linalg.norm(replay.arrays["sim/hand_keypoints"] - ep.arrays["sim/hand_keypoints"], axis=-1)
+    assert np.median(err) < 0.01  # the replayed hand follows the recorded one
+
+
+def test_record_stage_writes_and_resumes(tmp_path):
+    path = tmp_path / "ds"
+    first = record_dataset(path, "laptop", instances=[0, 1], episodes_per_instance=1, progress=False,
+                           keep_failed=True)
+    assert first.written == 2
+    ds = Dataset.open(path)
+    assert len(ds.episode_ids()) == 2
+    assert ds.hand_model["name"] in ("standin", "mano")
+    assert len(ds.asset_ids()) == 2
+    validate(path)
+    again = record_dataset(path, "laptop", instances=[0, 1], episodes_per_instance=1, progress=False,
+                           keep_failed=True)
+    assert (again.skipped, again.written) == (2, 0)
+    with pytest.raises(ContactArtError, match="unknown category 'toaster'"):
+        record_dataset(path, "toaster")
+
+
+def test_kill_and_resume_matches_uninterrupted(tmp_path):
+    args = ["--category", "laptop", "--instances", "0-1", "--episodes-per-instance", "2", "--keep-failed"]
+    full = tmp_path / "full"
+    subprocess.run([EXE, "record", str(full), *args], check=True, capture_output=True, timeout=600)
+    part = tmp_path / "part"
+    proc = subprocess.Popen([EXE, "record", str(part), *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        if part.exists():
+            try:
+                if len(Dataset.open(part).episode_ids()) >= 1:
+                    break
+            except ContactArtError:
+                pass
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    interrupted = Dataset.open(part).episode_ids()
+    assert 1 <= len(interrupted) < 4
+    subprocess.run([EXE, "record", str(part), *args], check=True, capture_output=True, timeout=600)
+    a, b = Dataset.open(full), Dataset.open(part)
+    assert a.episode_ids() == b.episode_ids()
+    assert len(a.episode_ids()) == 4
+    for eid in a.episode_ids():
+        for name in ("sim/link_pose", "sim/hand_pose", "sim/contact_position"):
+            assert np.array_equal(a.episode(eid)[name], b.episode(eid)[name]), (eid, name)
