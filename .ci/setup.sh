@@ -5,7 +5,7 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 VENV=.venv
 TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
-EXTRAS=${EXTRAS:-dev}
+EXTRAS=${EXTRAS:-dev,video}
 
 log() { printf '[setup] %s\n' "$*"; }
 
@@ -69,14 +69,17 @@ fi
 log "installing contactart-data[$EXTRAS]"
 $PIP install -q -e ".[$EXTRAS]"
 
-# sapien declares opencv-python; opencv-python-headless provides the same cv2 package without GUI libs.
-# Both write into site-packages/cv2, so keep exactly one: drop opencv-python, then restore headless's files.
-if $PIP show -q opencv-python >/dev/null 2>&1; then
-    log "replacing opencv-python (pulled by sapien) with opencv-python-headless"
-    headless=$($VENV/bin/python -c "import importlib.metadata as m; print(m.version('opencv-python-headless'))")
-    $PIP uninstall -q -y opencv-python
-    $PIP install -q --force-reinstall --no-deps "opencv-python-headless==$headless"
-fi
+# sapien declares opencv-python and mediapipe opencv-contrib-python; opencv-python-headless provides the same
+# cv2 package without GUI libs. All write into site-packages/cv2, so keep exactly one: drop the others, then
+# restore headless's files.
+for other in opencv-python opencv-contrib-python; do
+    if $PIP show -q "$other" >/dev/null 2>&1; then
+        log "replacing $other with opencv-python-headless"
+        headless=$($VENV/bin/python -c "import importlib.metadata as m; print(m.version('opencv-python-headless'))")
+        $PIP uninstall -q -y "$other"
+        $PIP install -q --force-reinstall --no-deps "opencv-python-headless==$headless"
+    fi
+done
 $VENV/bin/python - <<'PY'
 import importlib.metadata as m
 import cv2, sapien, zarr, icechunk, torch
@@ -86,4 +89,9 @@ assert cv2.StereoSGBM_create is not None
 print(f"[setup] ok: sapien {sapien.__version__}, zarr {zarr.__version__}, icechunk {icechunk.__version__}, "
       f"torch {torch.__version__}, cv2 {cv2.__version__}")
 PY
+case ",$EXTRAS," in
+    *,video,*)
+        # MediaPipe's hand model, built once from the mediapipe 0.10.21 wheel (Apache-2.0 tflite files).
+        log "hand landmarker model: $($VENV/bin/python -m contactart_data.record.mediapipe_models)" ;;
+esac
 echo "$want" > "$stamp"

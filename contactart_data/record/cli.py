@@ -35,8 +35,11 @@ def record(dataset, category, instances, episodes_per_instance, operator, input_
       contactart record data/demo --category laptop --instances 0-1 --episodes-per-instance 2
       contactart record data/demo --category drawer --workers 2 --keep-failed
       contactart record data/demo --category microwave --operator trajectory --input wave.npz
+      contactart record data/demo --category microwave --operator video --input hand.mp4 --instances 0
       contactart record data/pm --category laptop --assets assets/partnet
     """
+    if input_path is not None and input_path.isdigit() and operator == "video":
+        input_path = int(input_path)  # a camera index for live capture
     summary = record_dataset(
         dataset, category, instances=parse_indices(instances), episodes_per_instance=episodes_per_instance,
         operator=operator, input_path=input_path, seed=seed, fps=fps, sim_hz=sim_hz, workers=workers,

@@ -59,11 +59,14 @@ def record_episode(
     sim_hz: float = 240.0,
     qa_config: qa.QAConfig | None = None,
     scripted_params: ScriptedParams | None = None,
+    operator_attrs: dict | None = None,
 ) -> RecordedEpisode:
     """Simulate one episode and return what was recorded, with its QA verdict."""
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
     shape = np.zeros(10)
+    if trajectory is not None and trajectory.hand_shape is not None:
+        shape = np.asarray(trajectory.hand_shape, dtype=np.float64)
     scene = RecordScene(asset_dir, meta, hand_model, shape, sim_hz)
     qa_config = qa_config or qa.QAConfig()
     if operator == "scripted":
@@ -78,7 +81,7 @@ def record_episode(
         program = None
         duration = float(trajectory.timestamps[-1] - trajectory.timestamps[0])
         target_link = _default_target(meta)
-        op_attrs = {"type": "trajectory", "frames": len(trajectory)}
+        op_attrs = {"type": "trajectory", "frames": len(trajectory), **(operator_attrs or {})}
     else:
         raise ValueError(f"unknown operator {operator!r}")
 
@@ -94,7 +97,7 @@ def record_episode(
     target_links = {target_index} | {
         i for i, name in enumerate(scene.link_names) if _parent_chain(meta, name, target_link)
     }
-    n_frames = int(np.floor(duration * fps)) + 1
+    n_frames = int(np.floor(duration * fps + 1e-6)) + 1  # + 1e-6: 123.99999 frames of float time are 124
     frames: list[FrameState] = []
     dt = 1.0 / sim_hz
     step = 0

@@ -159,8 +159,13 @@ class ScriptedOperator:
             reach, below = -0.005, curl @ (self.center - mean_tip) - 0.5 * thickness - 0.012
         else:
             # A bar: tips beyond it, in the gap, to hook it. A grip or knob: tips under it, to press and pull.
-            reach = 0.5 * depth + 0.015 if self._handle else 0.0
-            gap = 0.008
+            if not self._handle:
+                reach = 0.0
+            elif meta["source"].get("kind") == "procedural":
+                reach = 0.5 * depth + 0.015  # the target is the bar alone: the gap lies behind it
+            else:
+                reach = 0.5 * depth - 0.002  # imported handles include their posts: the face is the box's back
+            gap = 0.008 if meta["source"].get("kind") == "procedural" else 0.012
             below = curl @ self.center - 0.5 * thickness - gap - (tips @ curl).max()
         # Fingertips centred on the target along the bar, `reach` past its centre along the approach.
         shift = (

@@ -60,6 +60,7 @@ class EpisodeTask:
     sim_hz: float
     max_attempts: int
     trajectory: Trajectory | None = None
+    operator_attrs: dict | None = None
 
 
 @dataclass
@@ -104,7 +105,7 @@ def run_task(task: EpisodeTask) -> tuple[RecordedEpisode, int, Counter]:
     for attempt in range(task.max_attempts):
         episode = record_episode(
             Path(task.asset_dir), meta, _hand_model(), task.seed + attempt, operator=task.operator,
-            trajectory=task.trajectory, fps=task.fps, sim_hz=task.sim_hz,
+            trajectory=task.trajectory, fps=task.fps, sim_hz=task.sim_hz, operator_attrs=task.operator_attrs,
         )
         episode.attrs["attempt"] = attempt
         if not episode.reasons:
@@ -141,7 +142,7 @@ def record_dataset(
     instances: list[int] | None = None,
     episodes_per_instance: int = 4,
     operator: str = "scripted",
-    input_path: str | None = None,
+    input_path: str | int | None = None,
     seed: int = 0,
     fps: float = 15.0,
     sim_hz: float = 240.0,
@@ -178,18 +179,21 @@ def record_dataset(
     with tempfile.TemporaryDirectory(prefix="contactart-assets-") as work:
         assets = _prepare_assets(category, instances, assets_dir, seed, Path(work))
         tasks: list[tuple[EpisodeTask, str, Path, dict]] = []
+        operator_attrs = None
         for asset_id, folder, meta, _index in assets:
             if operator == "video":
                 from contactart_data.record.video import video_trajectory
 
-                trajectory = video_trajectory(input_path, meta, fps=fps)[0]
+                trajectory, report = video_trajectory(input_path, meta, fps=fps, hand_model=_hand_model())
+                operator_attrs = {"type": "video", "input": str(input_path), **report.as_dict()}
             for k in range(episodes_per_instance):
-                eid = f"{asset_id}-{operator[:4]}-e{k:03d}"
+                eid = f"{asset_id}-{operator}-e{k:03d}"
                 if ds.has_episode(eid):
                     summary.skipped += 1
                     continue
                 task = EpisodeTask(eid, str(folder), derive_seed(seed, asset_id, operator, k), operator if
-                                   operator == "scripted" else "trajectory", fps, sim_hz, max_attempts, trajectory)
+                                   operator == "scripted" else "trajectory", fps, sim_hz, max_attempts, trajectory,
+                                   operator_attrs)
                 tasks.append((task, asset_id, folder, meta))
         summary.planned = len(tasks) + summary.skipped
         _run(ds, tasks, summary, workers, keep_failed, progress)
