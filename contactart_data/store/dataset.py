@@ -180,6 +180,10 @@ class EpisodeReader:
         """The camera attributes of one view."""
         return dict(self.group[f"views/{view}"].attrs)
 
+    def label_sets(self) -> list[str]:
+        """Names of the episode's label sets."""
+        return sorted(self.group["labels"].group_keys()) if "labels" in self.group else []
+
 
 class Dataset:
     """A contactart dataset opened at one version; `write()` appends episodes as one atomic commit."""
@@ -512,6 +516,27 @@ class WriteBatch:
         view_group = self.root.create_group(f"{where}/views/{view}")
         _write_arrays(view_group, prepared)
         view_group.attrs.update(attrs)
+        return True
+
+    def add_labels(self, episode_id: str, labelset: str, attrs: dict[str, Any], arrays: dict[str, Any]) -> bool:
+        """Add one label set (group kind given by attrs['kind']) to an episode; False when it already exists."""
+        _check_name("label set", labelset)
+        where = f"episodes/{episode_id}"
+        if not self.has_episode(episode_id):
+            raise StoreError(f"no episode {episode_id!r} to add labels {labelset} to")
+        group = self.root[where]
+        if "labels" in group and labelset in group["labels"]:
+            return False
+        specs = group_specs()
+        kind = attrs.get("kind")
+        if kind not in specs or not specs[kind].path.endswith("/labels/{labelset}"):
+            raise SchemaError(f"{where}/labels/{labelset}: unknown label kind {kind!r}")
+        lwhere = f"{where}/labels/{labelset}"
+        check_attrs(attrs, specs[kind].attrs_schema, lwhere)
+        prepared = _prepare_group(specs[kind].arrays, arrays, lwhere, {"T": int(group.attrs["n_frames"])})
+        label_group = self.root.create_group(lwhere)
+        _write_arrays(label_group, prepared)
+        label_group.attrs.update(attrs)
         return True
 
     def commit(self, message: str) -> str | None:

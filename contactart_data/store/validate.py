@@ -38,6 +38,17 @@ def problems(path: str | os.PathLike, at: str | None = None, limit: int = 50) ->
         note(check_attrs, attrs, specs["episode"].attrs_schema, where)
         dims = {"T": int(attrs["n_frames"])} if isinstance(attrs.get("n_frames"), int) else {}
         _check_group(group, specs["episode"], where, dims, note, found, skip=("views", "labels"))
+        if "labels" in group:
+            for labelset in sorted(group["labels"].group_keys()):
+                lgroup = group[f"labels/{labelset}"]
+                lattrs = dict(lgroup.attrs)
+                lwhere = f"{where}/labels/{labelset}"
+                kind = lattrs.get("kind")
+                if kind not in specs or not specs[kind].path.endswith("/labels/{labelset}"):
+                    found.append(f"{lwhere}: attribute kind: unknown label kind {kind!r}")
+                    continue
+                note(check_attrs, lattrs, specs[kind].attrs_schema, lwhere)
+                _check_group(lgroup, specs[kind], lwhere, dict(dims), note, found)
         if "views" in group:
             for view in sorted(group["views"].group_keys()):
                 vgroup = group[f"views/{view}"]

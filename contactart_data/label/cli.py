@@ -1,0 +1,42 @@
+"""CLI verb of the label stage."""
+
+from __future__ import annotations
+
+import click
+from rich.console import Console
+from rich.table import Table
+
+from contactart_data.label.stage import label_contacts
+
+
+@click.command("label-contacts")
+@click.argument("dataset", type=click.Path())
+@click.option("--threshold", default=0.005, show_default=True, help="Contact distance threshold in metres.")
+@click.option("--surface-samples", default="auto", show_default=True,
+              help="Surface samples per instance: a count, or 'auto' for one per (6 mm)^2 of surface (>= 4096).")
+@click.option("--episodes", default=None, help="Episode ids or glob patterns, comma-separated (default: all).")
+def label_contacts_cmd(dataset: str, threshold: float, surface_samples: str, episodes: str | None) -> None:
+    """Object-level contact maps: each surface sample's distance to the hand and its contact label, per frame.
+
+    Re-running computes only what is missing; another --threshold or --surface-samples writes a new label set
+    beside the old one, named by its parameters (e.g. object_sauto_t5mm, object_s4096_t10mm).
+
+    \b
+    Examples:
+      contactart label-contacts data/demo
+      contactart label-contacts data/demo --threshold 0.01 --episodes 'laptop-*'
+      contactart label-contacts data/demo --surface-samples 4096
+    """
+    summary = label_contacts(dataset, threshold=threshold, surface_samples=surface_samples, episodes=episodes)
+    table = Table(title=f"label-contacts {dataset}: {summary.labelset}", show_header=False)
+    table.add_row("episodes labelled", str(summary.labelled))
+    table.add_row("already labelled (skipped)", str(summary.skipped))
+    table.add_row("frames", str(summary.frames))
+    if summary.seconds and summary.frames:
+        table.add_row("frames/s", f"{summary.frames / summary.seconds:.1f}")
+    for category, share in sorted(summary.agreement.items()):
+        table.add_row(f"physics contacts with a labelled contact within 1 cm ({category})", f"{share:.3f}")
+    Console().print(table)
+
+
+commands = [label_contacts_cmd]

@@ -1,0 +1,120 @@
+"""Object-level contact maps: fixed surface samples per instance, their distance to the hand surface per frame."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from contactart_data.assets import read_urdf
+from contactart_data.assets.mesh import link_mesh
+from contactart_data.conventions.frames import pose_from_pq
+from contactart_data.hand import HandLayer, HandModel
+from contactart_data.label.distance import point_mesh_distance
+
+# Distances are exact up to this far from the hand; beyond it they are lower bounds (distance to the hand's box).
+EXACT_WITHIN = 0.01
+# "auto" sample count: one sample per (6 mm)^2 of surface, at least 4096. A fixed count would leave a large
+# cabinet with 2.5 cm between samples, too coarse for fingertip contacts (measured: 14% of PhysX contacts
+# had a labelled sample within 1 cm at 4096 samples, 100% at 65536).
+AUTO_SPACING = 0.006
+AUTO_MIN, AUTO_MAX = 4096, 262144
+
+
+def link_meshes(asset_dir: str | Path, meta: dict, link_names: list[str]) -> list[tuple[int, object]]:
+    """(link index, trimesh in the link frame) of every link with a visual mesh."""
+    robot = read_urdf(Path(asset_dir) / meta["urdf"])
+    out = []
+    for index, name in enumerate(link_names):
+        mesh = link_mesh(robot, name, asset_dir)
+        if mesh is not None and len(mesh.faces):
+            out.append((index, mesh))
+    return out
+
+
+def auto_sample_count(asset_dir: str | Path, meta: dict, link_names: list[str]) -> int:
+    """Samples for about AUTO_SPACING between neighbours over the instance's whole surface."""
+    area = sum(float(m.area) for _, m in link_meshes(asset_dir, meta, link_names))
+    return int(np.clip(np.ceil(area / AUTO_SPACING**2), AUTO_MIN, AUTO_MAX))
+
+
+def surface_samples(
+    asset_dir: str | Path, meta: dict, link_names: list[str], count: int, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Samples spread evenly by area over all parts: (points [S,3] and normals [S,3] in their link's frame,
+    link index [S] into `link_names`)."""
+    meshes = link_meshes(asset_dir, meta, link_names)
+    tri = np.concatenate([np.asarray(m.triangles) for _, m in meshes])
+    normals = np.concatenate([np.asarray(m.face_normals) for _, m in meshes])
+    owner = np.concatenate([np.full(len(m.faces), i) for i, m in meshes])
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    rng = np.random.default_rng(seed)
+    # Stratified by area: each sample owns an equal slice of the cumulative area, so parts get their share.
+    cum = np.cumsum(area)
+    u = (np.arange(count) + rng.uniform(size=count)) / count * cum[-1]
+    face = np.minimum(np.searchsorted(cum, u), len(area) - 1)
+    r1, r2 = rng.uniform(size=count), rng.uniform(size=count)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    points = (tri[face] * bary[:, :, None]).sum(axis=1)
+    return points.astype(np.float32), normals[face].astype(np.float32), owner[face].astype(np.int16)
+
+
+def posed_samples(link_pose: np.ndarray, points: np.ndarray, links: np.ndarray) -> np.ndarray:
+    """World positions [T,S,3] of link-frame samples, given link poses [T,L,7] (x, y, z, qw, qx, qy, qz)."""
+    out = np.empty((len(link_pose), len(points), 3))
+    for t, frame in enumerate(link_pose):
+        poses = np.stack([pose_from_pq(p[:3], p[3:]) for p in frame])
+        rot, trans = poses[links, :3, :3], poses[links, :3, 3]
+        out[t] = np.einsum("sij,sj->si", rot, points) + trans
+    return out
+
+
+def hand_vertices(model: HandModel, pose: np.ndarray, shape: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """Hand mesh vertices [T,V,3] (world) of recorded MANO parameters."""
+    layer = HandLayer(model, dtype=torch.float64)
+    with torch.no_grad():
+        out = layer(
+            torch.as_tensor(np.asarray(pose, dtype=np.float64)),
+            torch.as_tensor(np.broadcast_to(np.asarray(shape, dtype=np.float64), (len(pose), 10)).copy()),
+            torch.as_tensor(np.asarray(trans, dtype=np.float64)),
+        )
+    return out.vertices.numpy()
+
+
+def contact_distances(samples_world: np.ndarray, verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Distance [T,S] from each posed sample to the hand surface (point to triangle) in every frame."""
+    out = np.empty(samples_world.shape[:2])
+    for t in range(len(samples_world)):
+        out[t], _ = point_mesh_distance(samples_world[t], verts[t], faces, EXACT_WITHIN)
+    return out
+
+
+def physics_agreement(
+    contact_position: np.ndarray, contact_offsets: np.ndarray, samples_world: np.ndarray, contact: np.ndarray,
+    radius: float = 0.01,
+) -> dict[str, float]:
+    """How well labelled contacts match PhysX contacts.
+
+    physics_matched: share of PhysX contact points with a labelled contact sample within `radius`;
+    label_only_frames: share of frames without any PhysX contact that still have labelled contacts."""
+    matched = total = 0
+    label_only = no_physics = 0
+    for t in range(len(samples_world)):
+        pts = contact_position[contact_offsets[t] : contact_offsets[t + 1]]
+        labelled = samples_world[t][contact[t]]
+        if len(pts) == 0:
+            no_physics += 1
+            label_only += bool(len(labelled))
+            continue
+        total += len(pts)
+        if len(labelled):
+            d = np.linalg.norm(pts[:, None, :] - labelled[None, :, :], axis=-1).min(axis=1)
+            matched += int((d <= radius).sum())
+    return {
+        "physics_contacts": int(total),
+        "physics_matched": matched / total if total else float("nan"),
+        "frames_without_physics": int(no_physics),
+        "label_only_frames": label_only / no_physics if no_physics else 0.0,
+    }

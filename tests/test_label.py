@@ -1,0 +1,116 @@
+"""Object-level contact labels: exact distances, determinism, agreement with PhysX contacts, the stage."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from contactart_data.errors import ContactArtError
+from contactart_data.hand import HandLayer, load_hand_model
+from contactart_data.label import label_contacts, labelset_name, point_mesh_distance
+from contactart_data.record.stage import record_dataset
+from contactart_data.store import Dataset, validate
+
+THRESHOLD = 0.005
+
+
+@pytest.fixture(scope="module")
+def hand():
+    model = load_hand_model()
+    with torch.no_grad():
+        pose = torch.zeros(1, 48)
+        pose[0, 3:] = 0.3 * torch.rand(45, generator=torch.Generator().manual_seed(0))
+        verts = HandLayer(model)(pose, torch.zeros(1, 10)).vertices[0].double().numpy()
+    return verts, np.asarray(model.f)
+
+
+def test_distances_match_trimesh(hand):
+    verts, faces = hand
+    rng = np.random.default_rng(0)
+    centre = verts.mean(axis=0)
+    points = centre + rng.normal(scale=0.03, size=(400, 3))
+    ours, exact = point_mesh_distance(points, verts, faces, exact_within=0.03)
+    _, ref, _ = trimesh.proximity.closest_point(trimesh.Trimesh(verts, faces, process=False), points)
+    assert exact.mean() > 0.5 and (ref[~exact] > 0.03).all()
+    assert np.abs(ours[exact] - ref[exact]).max() < 1e-5
+    # Beyond the exact range the value is a lower bound that still rules out contact.
+    assert (ours[~exact] <= ref[~exact] + 1e-9).all() and (ours[~exact] >= 0.03).all()
+
+
+@pytest.mark.parametrize("offset, expected", [(THRESHOLD - 2e-4, True), (THRESHOLD + 2e-4, False)])
+def test_flat_part_at_known_offset(hand, offset, expected):
+    verts, faces = hand
+    lowest = verts[np.argmin(verts[:, 2])]
+    # A flat part: a grid of samples in a plane `offset` below the hand's lowest vertex.
+    xs, ys = np.meshgrid(np.linspace(-0.02, 0.02, 41), np.linspace(-0.02, 0.02, 41))
+    plane = np.stack([lowest[0] + xs.ravel(), lowest[1] + ys.ravel(), np.full(xs.size, lowest[2] - offset)], 1)
+    dist, _ = point_mesh_distance(plane, verts, faces)
+    below = plane[np.argmin(dist)]
+    assert dist.min() == pytest.approx(offset, abs=1e-9)  # the sample right under the lowest vertex
+    assert np.allclose(below[:2], lowest[:2])
+    assert (dist < THRESHOLD).any() == expected
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    path = tmp_path_factory.mktemp("label") / "ds"
+    for category in ("laptop", "drawer", "safe", "microwave", "trashcan"):
+        record_dataset(path, category, instances=[0], episodes_per_instance=1, progress=False)
+    return path
+
+
+def test_labels_agree_with_physics(recorded):
+    summary = label_contacts(recorded, threshold=THRESHOLD, progress=False)
+    print("agreement by category:", summary.agreement)
+    assert set(summary.agreement) == {"laptop", "drawer", "safe", "microwave", "trashcan"}
+    for category, share in summary.agreement.items():
+        assert share >= 0.9, (category, share)
+    ds = Dataset.open(recorded)
+    for eid in ds.episode_ids():
+        ep = ds.episode(eid)
+        labels = ep.group[f"labels/{summary.labelset}"]
+        distance, contact = labels["distance"][...], labels["contact"][...]
+        assert distance.dtype == np.float16 and contact.dtype == bool
+        assert contact.shape == (ep.attrs["n_frames"], labels.attrs["surface_samples"])
+        assert labels.attrs["surface_samples"] >= 4096
+        assert np.array_equal(contact, distance.astype(np.float32) < THRESHOLD) or (
+            np.abs(distance[contact != (distance < THRESHOLD)].astype(np.float32) - THRESHOLD) < 1e-5
+        ).all()
+        assert contact.any(), eid  # scripted episodes touch their object
+        assert np.bincount(labels["sample_links"][...]).min() > 0  # every part got samples
+    validate(recorded)
+
+
+def test_relabel_is_deterministic_and_resumes(recorded, tmp_path):
+    ds = Dataset.open(recorded)
+    eid = ds.episode_ids()[0]
+    first = label_contacts(recorded, threshold=0.01, episodes=eid, progress=False)
+    assert first.labelled == 1
+    again = label_contacts(recorded, threshold=0.01, episodes=eid, progress=False)
+    assert (again.labelled, again.skipped) == (0, 1)
+    # Another threshold is a new set beside the old one, and recomputing gives identical arrays.
+    from contactart_data.hand import load_hand_model
+    from contactart_data.label.stage import label_episode
+
+    ds = Dataset.open(recorded)
+    attrs, arrays = label_episode(ds, eid, 0.01, "auto", tmp_path, load_hand_model())
+    stored = ds.episode(eid).group[f"labels/{labelset_name(0.01, 'auto')}"]
+    for name, value in arrays.items():
+        assert np.array_equal(stored[name][...], value), name
+    assert labelset_name(0.01, "auto") in ds.episode(eid).label_sets()
+    assert labelset_name(THRESHOLD, "auto") in ds.episode(eid).label_sets()
+
+
+def test_bad_label_input(recorded, tmp_path):
+    with pytest.raises(ContactArtError, match="--threshold must be > 0"):
+        label_contacts(recorded, threshold=0.0)
+    with pytest.raises(ContactArtError, match="--surface-samples must be 'auto' or a count"):
+        label_contacts(recorded, surface_samples="many")
+    with pytest.raises(ContactArtError, match="matches none"):
+        label_contacts(recorded, episodes="nope-*")
+    empty = tmp_path / "empty"
+    Dataset.create(empty)
+    with pytest.raises(ContactArtError, match="has no episodes: run `contactart record"):
+        label_contacts(empty)
