@@ -16,7 +16,9 @@ _STAGE_COMMANDS: list[tuple[str, str]] = [
     ("contactart_data.assets.cli", "commands"),
     ("contactart_data.hand.cli", "commands"),
     ("contactart_data.record.cli", "commands"),
+    ("contactart_data.render.cli", "commands"),
     ("contactart_data.label.cli", "commands"),
+    ("contactart_data.view.cli", "commands"),
 ]
 
 

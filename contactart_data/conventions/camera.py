@@ -46,7 +46,9 @@ def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def backproject(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray | None = None) -> np.ndarray:
+def backproject(
+    depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray | None = None
+) -> np.ndarray:
     """Points [H, W, 3] of a z-depth image, in the camera frame or, given extrinsics, in the world."""
     h, w = depth.shape
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
@@ -59,7 +61,9 @@ def backproject(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarra
     return points @ world_from_cv[:3, :3].T + world_from_cv[:3, 3]
 
 
-def project(points: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project(
+    points: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixel coordinates [N, 2] (continuous, OpenCV) and z-depth [N] of world points."""
     cam = points @ extrinsics[:3, :3].T + extrinsics[:3, 3]
     uv = cam[:, :2] / cam[:, 2:3] * np.diag(intrinsics)[:2] + intrinsics[:2, 2]

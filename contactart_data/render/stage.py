@@ -1,0 +1,395 @@
+"""The render stage: re-render stored episodes from seeded cameras into views of the same store.
+
+Nothing is simulated again: each frame places the recorded link poses and the hand mesh of that frame.
+Views are sampled per (seed, episode, view index), so re-running renders only missing views and adding
+views keeps the earlier ones bit-identical.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import multiprocessing
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from contactart_data import __version__
+from contactart_data.errors import ContactArtError
+from contactart_data.render.cameras import PRESETS, Camera, sample_cameras, view_rng
+from contactart_data.render.scene import SHADERS, EpisodeScene, label_map
+from contactart_data.render.stereo import MATCHERS, StereoConfig, d415
+
+STEREO_MODELS = ("d415", "none")
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """What to render: number of views, image size, sensor, camera preset, shader and seed."""
+
+    views: int = 8
+    width: int = 640
+    height: int = 480
+    stereo: str = "d415"  # d415 | none
+    cameras: str = "hemisphere"  # a preset or a JSON file of cameras
+    shader: str = "minimal"
+    seed: int = 0
+    save_ir: bool = False
+    randomise: bool = True
+    stereo_width: int = 848  # IR image width of the sensor (the D415's 1280 scaled; height follows)
+    stereo_matcher: str = "fast"
+
+    def check(self) -> RenderOptions:
+        """Raise ContactArtError naming the first bad option; return self."""
+        if self.views < 0:
+            raise ContactArtError(f"--views must be >= 0, got {self.views}")
+        if self.width < 8 or self.height < 8:
+            raise ContactArtError(f"image size {self.width}x{self.height} is too small (at least 8x8)")
+        if self.stereo not in STEREO_MODELS:
+            raise ContactArtError(f"unknown stereo model {self.stereo!r}; known: {', '.join(STEREO_MODELS)}")
+        if self.shader not in SHADERS:
+            raise ContactArtError(f"unknown shader {self.shader!r}; known: {', '.join(SHADERS)}")
+        if self.cameras not in PRESETS and not Path(self.cameras).is_file():
+            raise ContactArtError(
+                f"--cameras {self.cameras!r} is neither a preset ({', '.join(PRESETS)}) nor a file"
+            )
+        if self.stereo_matcher not in MATCHERS:
+            raise ContactArtError(
+                f"unknown stereo matcher {self.stereo_matcher!r}; known: {', '.join(MATCHERS)}"
+            )
+        if self.stereo != "none" and self.stereo_width < 64:
+            raise ContactArtError(f"stereo IR width {self.stereo_width} is too small (at least 64)")
+        return self
+
+    def stereo_config(self) -> StereoConfig | None:
+        """The sensor of these options, or None for --stereo none."""
+        if self.stereo == "none":
+            return None
+        return d415(self.stereo_width, matcher=self.stereo_matcher)
+
+
+@dataclass
+class RenderSummary:
+    """What one `render_dataset` call did."""
+
+    episodes: int = 0
+    views_added: int = 0
+    views_kept: int = 0
+    frames_rendered: int = 0
+    seconds: float = 0.0
+    per_episode: dict[str, list[str]] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain values."""
+        return asdict(self)
+
+
+def select_episodes(ds, selector: str | None) -> list[str]:
+    """Episode ids matching a selector: comma-separated ids or globs, or `category:NAME`; None or 'all' = every one."""
+    ids = ds.episode_ids()
+    if selector is None or selector.strip() in ("", "all", "*"):
+        return ids
+    chosen: list[str] = []
+    for term in (t.strip() for t in selector.split(",")):
+        if not term:
+            continue
+        if term.startswith("category:"):
+            cat = term.split(":", 1)[1]
+            hits = [e for e in ids if ds.episode(e).attrs.get("category") == cat]
+        else:
+            hits = [e for e in ids if fnmatch.fnmatchcase(e, term)]
+        if not hits:
+            raise ContactArtError(f"--episodes {term!r} matches no episode of {ds.path}")
+        chosen.extend(h for h in hits if h not in chosen)
+    return sorted(chosen)
+
+
+# --------------------------------------------------------------------------------------------------------
+# The hand
+
+
+def hand_vertices(ds, episode) -> tuple[np.ndarray | None, np.ndarray | None, dict[str, Any] | None]:
+    """Per-frame hand vertices [T, V, 3], faces and the model identity, from the episode's hand parameters."""
+    import torch
+
+    from contactart_data.hand.model import hand_model_identity, load_hand_model
+
+    try:
+        pose = episode["sim/hand_pose"]
+        shape = episode["sim/hand_shape"]
+        trans = episode["sim/hand_trans"]
+    except ContactArtError:
+        return None, None, None
+    wanted = ds.hand_model
+    model = load_hand_model(wanted["name"] if wanted else "standin", side=(wanted or {}).get("side", "right"))
+    identity = hand_model_identity(model)
+    if wanted and wanted.get("sha256") and wanted["sha256"] != identity["sha256"]:
+        raise ContactArtError(
+            f"{ds.path} was recorded with hand model {wanted['name']} ({wanted['sha256'][:12]}), "
+            f"but the available one hashes to {identity['sha256'][:12]}"
+        )
+    layer = _hand_layer(model, identity["sha256"])
+    n = pose.shape[0]
+    with torch.no_grad():
+        out = layer(
+            torch.as_tensor(pose, dtype=torch.float32),
+            torch.as_tensor(np.broadcast_to(shape, (n, shape.shape[-1])).copy(), dtype=torch.float32),
+            torch.as_tensor(trans, dtype=torch.float32),
+        )
+    return out.vertices.numpy(), np.asarray(model.f, dtype=np.uint32), identity
+
+
+_LAYERS: dict[str, Any] = {}
+
+
+def _hand_layer(model, sha256: str):
+    """One hand layer per model content and process (MANO loads give a new object every time)."""
+    from contactart_data.hand.layer import HandLayer
+
+    if sha256 not in _LAYERS:
+        _LAYERS[sha256] = HandLayer(model)
+    return _LAYERS[sha256]
+
+
+# --------------------------------------------------------------------------------------------------------
+# One episode
+
+
+def episode_cameras(ds, episode, views: list[int], options: RenderOptions) -> dict[int, Camera]:
+    """The cameras of some view indices of an episode (seeded per view, so independent of how many)."""
+    meta = ds.asset_meta(episode.attrs["asset_id"])
+    lo, hi = np.asarray(meta["bbox"]["min"]), np.asarray(meta["bbox"]["max"])
+    hand = None
+    try:
+        hand = np.asarray(episode["sim/hand_trans"], dtype=np.float64).mean(axis=0)
+    except ContactArtError:
+        pass
+    return sample_cameras(
+        options.cameras,
+        views,
+        options.seed,
+        episode.episode_id,
+        options.width,
+        options.height,
+        (lo + hi) / 2,
+        float(np.linalg.norm(hi - lo)),
+        hand=hand,
+    )
+
+
+def render_episode(
+    ds,
+    episode_id: str,
+    views: list[int],
+    options: RenderOptions,
+    work_dir: str | Path,
+    on_frame: Callable[[], None] | None = None,
+) -> Iterator[tuple[str, dict[str, Any], dict[str, np.ndarray]]]:
+    """Yield (view name, attrs, arrays) for each requested view index of one episode, rendered in order."""
+    options.check()
+    episode = ds.episode(episode_id)
+    attrs = episode.attrs
+    meta = ds.asset_meta(attrs["asset_id"])
+    asset_dir = ds.export_asset(attrs["asset_id"], work_dir)
+    link_names = list(attrs.get("link_names") or [])
+    if not link_names:
+        raise ContactArtError(f"episode {episode_id} has no link_names attribute: cannot place its links")
+    verts, faces, hand_identity = hand_vertices(ds, episode)
+    stereo_cfg = options.stereo_config()
+    scene = EpisodeScene(
+        asset_dir,
+        meta,
+        link_names,
+        episode["sim/link_pose"],
+        verts,
+        faces,
+        stereo=stereo_cfg,
+        shader=options.shader,
+    )
+    labels = label_map(link_names, meta)
+    cams = episode_cameras(ds, episode, views, options)
+    n = scene.n_frames
+    for v in views:
+        cam = cams[v]
+        scene.set_camera(cam)
+        appearance = scene.randomise(view_rng(options.seed, episode_id, v, "appearance"), options.randomise)
+        stereo_rng = view_rng(options.seed, episode_id, v, "stereo")
+        h, w = cam.height, cam.width
+        rgb = np.empty((n, h, w, 3), np.uint8)
+        depth = np.empty((n, h, w), np.float32)
+        seg = np.empty((n, h, w), np.int16)
+        sdepth = np.empty((n, h, w), np.float32) if stereo_cfg else None
+        ir = [] if (stereo_cfg and options.save_ir) else None
+        for t in range(n):
+            frame = scene.render_frame(t, stereo_rng, keep_ir=ir is not None)
+            rgb[t], depth[t], seg[t] = frame.rgb, frame.depth, frame.segmentation
+            if sdepth is not None:
+                sdepth[t] = frame.stereo["stereo_depth"]
+                if ir is not None:
+                    ir.append((frame.stereo["ir_left"], frame.stereo["ir_right"]))
+            if on_frame is not None:
+                on_frame()
+        arrays = {"rgb": rgb, "depth": depth, "segmentation": seg}
+        if sdepth is not None:
+            arrays["stereo_depth"] = sdepth
+        if ir is not None:
+            arrays["ir_left"] = np.stack([p[0] for p in ir])
+            arrays["ir_right"] = np.stack([p[1] for p in ir])
+        yield str(v), view_attrs(cam, scene, options, v, appearance, labels, hand_identity), arrays
+
+
+def view_attrs(
+    cam: Camera,
+    scene: EpisodeScene,
+    options: RenderOptions,
+    view: int,
+    appearance: dict[str, Any],
+    labels: dict[str, Any],
+    hand_identity: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """The stored attributes of one view: camera, sensor, label map, sampled appearance and render settings."""
+    import sapien
+
+    attrs = cam.attrs()
+    sensor: dict[str, Any] = {"model": "pinhole", "stereo": None}
+    if scene.sensor is not None:
+        cfg = scene.sensor.config
+        rgb_from_left, rgb_from_right = scene.sensor.rgb_from_left(), scene.sensor.rgb_from_right()
+        sensor = {
+            "model": cfg.name,
+            "stereo": cfg.as_dict(),
+            "ir_left": {"extrinsics": (np.linalg.inv(rgb_from_left) @ cam.extrinsics).tolist()},
+            "ir_right": {"extrinsics": (np.linalg.inv(rgb_from_right) @ cam.extrinsics).tolist()},
+            "depth_registration": "left IR depth splatted into the colour camera, z-buffered; 0 = invalid",
+        }
+    attrs["sensor"] = sensor
+    attrs["labels"] = labels
+    attrs["appearance"] = appearance
+    attrs["render"] = {
+        "shader": options.shader,
+        "seed": int(options.seed),
+        "view_index": int(view),
+        "randomise": bool(options.randomise),
+        "cameras": options.cameras if options.cameras in PRESETS else Path(options.cameras).name,
+        "hand_model": hand_identity,
+        "software": {"contactart_data": __version__, "sapien": sapien.__version__},
+        "depth": "float32 m along camera +z from the depth buffer (float32; resolution < 0.01 mm at 2 m)",
+    }
+    return attrs
+
+
+# --------------------------------------------------------------------------------------------------------
+# The dataset
+
+
+def missing_views(episode, wanted: int) -> list[int]:
+    """View indices in range(wanted) that the episode does not hold yet."""
+    have = set(episode.view_ids())
+    return [v for v in range(wanted) if str(v) not in have]
+
+
+def render_dataset(
+    path: str | Path,
+    options: RenderOptions,
+    episodes: str | None = None,
+    workers: int = 1,
+    progress: bool = True,
+    work_dir: str | Path | None = None,
+) -> RenderSummary:
+    """Render the missing views of the selected episodes; one commit per episode (its batch of new views)."""
+    from contactart_data.store import Dataset
+
+    options.check()
+    start = time.perf_counter()
+    ds = Dataset.open(path)
+    todo = []
+    summary = RenderSummary()
+    for eid in select_episodes(ds, episodes):
+        ep = ds.episode(eid)
+        miss = missing_views(ep, options.views)
+        summary.views_kept += options.views - len(miss)
+        if miss:
+            todo.append((eid, miss, int(ep.attrs["n_frames"])))
+    total = sum(len(m) * n for _, m, n in todo)
+    with tempfile.TemporaryDirectory(prefix="contactart-render-") as tmp:
+        work = Path(work_dir) if work_dir is not None else Path(tmp)
+        bar = _Progress(total, progress)
+        with bar:
+            if workers <= 1 or len(todo) <= 1:
+                for eid, miss, _ in todo:
+                    added = _render_and_write(str(ds.path), eid, miss, options, work, bar.advance)
+                    summary.per_episode[eid] = added
+            else:
+                ctx = multiprocessing.get_context("spawn")
+                with ctx.Pool(min(workers, len(todo))) as pool:
+                    jobs = [(str(ds.path), eid, miss, options, str(work)) for eid, miss, _ in todo]
+                    for (eid, miss, n), added in zip(todo, pool.imap(_worker, jobs), strict=True):
+                        summary.per_episode[eid] = added
+                        bar.advance(len(miss) * n)
+    summary.episodes = len(todo)
+    summary.views_added = sum(len(v) for v in summary.per_episode.values())
+    summary.frames_rendered = total
+    summary.seconds = time.perf_counter() - start
+    return summary
+
+
+def _worker(job) -> list[str]:
+    path, eid, miss, options, work = job
+    return _render_and_write(path, eid, miss, options, Path(work), None)
+
+
+def _render_and_write(
+    path: str, eid: str, views: list[int], options: RenderOptions, work: Path, advance
+) -> list[str]:
+    """Render views of one episode and add them in one batch (the commit happens when all are added)."""
+    from contactart_data.store import Dataset
+
+    ds = Dataset.open(path)
+    tick = (lambda: advance(1)) if advance is not None else None
+    message = f"render {eid}: views {','.join(map(str, views))} ({options.width}x{options.height})"
+    with ds.write(message) as batch, ThreadPoolExecutor(1, thread_name_prefix="view-writer") as writer:
+        # Each view is compressed and written on one writer thread while the next view renders; the commit at
+        # the end of the block makes them all visible at once.
+        futures = []
+        for name, attrs, arrays in render_episode(ds, eid, views, options, work, on_frame=tick):
+            if futures:
+                futures[-1][1].result()  # at most two views in memory: the one writing and the one rendering
+            futures.append((name, writer.submit(batch.add_view, eid, name, attrs, arrays)))
+        added = [name for name, fut in futures if fut.result()]
+    return added
+
+
+class _Progress:
+    """A rich progress bar over frame-views, or nothing when disabled."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.enabled = total, enabled and total > 0
+        self._progress = None
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+            self._progress = Progress(
+                "[progress.description]{task.description}",
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeRemainingColumn(),
+                transient=True,
+            )
+            self._progress.__enter__()
+            self._task = self._progress.add_task("rendering frame-views", total=self.total)
+        return self
+
+    def advance(self, n: int = 1) -> None:
+        if self._progress is not None:
+            self._progress.advance(self._task, n)
+
+    def __exit__(self, *exc):
+        if self._progress is not None:
+            self._progress.__exit__(*exc)
