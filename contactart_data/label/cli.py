@@ -14,9 +14,17 @@ from contactart_data.label.stage import label_contacts
 @click.option("--threshold", default=0.005, show_default=True, help="Contact distance threshold in metres.")
 @click.option("--surface-samples", default="auto", show_default=True,
               help="Surface samples per instance: a count, or 'auto' for one per (6 mm)^2 of surface (>= 4096).")
+@click.option("--points", default=1024, show_default=True, help="Points per labelled partial point cloud.")
+@click.option("--depth", default="stereo", show_default=True, type=click.Choice(["stereo", "clean", "both"]),
+              help="Which rendered depth the point clouds are back-projected from.")
 @click.option("--episodes", default=None, help="Episode ids or glob patterns, comma-separated (default: all).")
-def label_contacts_cmd(dataset: str, threshold: float, surface_samples: str, episodes: str | None) -> None:
-    """Object-level contact maps: each surface sample's distance to the hand and its contact label, per frame.
+def label_contacts_cmd(dataset: str, threshold: float, surface_samples: str, points: int, depth: str,
+                       episodes: str | None) -> None:
+    """Contact labels: object-level contact maps per episode, labelled partial point clouds per rendered view.
+
+    The object map holds each surface sample's distance to the hand and its contact label, per frame. Each
+    rendered view and frame gets a point cloud cropped around hand and object, with part, NOCS and contact
+    labels per point (labels from the clean geometry, points from --depth) and the GT in the camera frame.
 
     Re-running computes only what is missing; another --threshold or --surface-samples writes a new label set
     beside the old one, named by its parameters (e.g. object_sauto_t5mm, object_s4096_t10mm).
@@ -27,11 +35,13 @@ def label_contacts_cmd(dataset: str, threshold: float, surface_samples: str, epi
       contactart label-contacts data/demo --threshold 0.01 --episodes 'laptop-*'
       contactart label-contacts data/demo --surface-samples 4096
     """
-    summary = label_contacts(dataset, threshold=threshold, surface_samples=surface_samples, episodes=episodes)
+    summary = label_contacts(dataset, threshold=threshold, surface_samples=surface_samples, points=points,
+                             depth=depth, episodes=episodes)
     table = Table(title=f"label-contacts {dataset}: {summary.labelset}", show_header=False)
     table.add_row("episodes labelled", str(summary.labelled))
     table.add_row("already labelled (skipped)", str(summary.skipped))
     table.add_row("frames", str(summary.frames))
+    table.add_row("point-cloud sets (episode x view x depth)", f"{summary.clouds} ({summary.cloud_frames} frames)")
     if summary.seconds and summary.frames:
         table.add_row("frames/s", f"{summary.frames / summary.seconds:.1f}")
     for category, share in sorted(summary.agreement.items()):

@@ -64,6 +64,8 @@ class LabelSummary:
     frames: int = 0
     seconds: float = 0.0
     agreement: dict = field(default_factory=dict)  # category -> pooled physics agreement
+    clouds: int = 0  # (episode, view, depth kind) point-cloud sets written
+    cloud_frames: int = 0
 
 
 def label_episode(
@@ -105,20 +107,95 @@ def label_episode(
     return attrs, arrays
 
 
+def pointcloud_set_name(view: str, depth: str, points: int, threshold: float) -> str:
+    """Name of a point-cloud label set: view, depth kind and parameters."""
+    return f"pc_v{view}_{depth}_n{points}_t{threshold * 1000:g}mm"
+
+
+def _stable_seed(*parts: object) -> int:
+    import hashlib
+
+    return int.from_bytes(hashlib.sha256("/".join(map(str, parts)).encode()).digest()[:4], "little") & 0x7FFFFFFF
+
+
+def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_points: int, threshold: float,
+               model) -> tuple[dict, dict]:
+    """Labelled point clouds of every frame of one view: (attrs, arrays) of its label set."""
+    import torch
+
+    from contactart_data.hand import HandLayer
+    from contactart_data.label.pointcloud import frame_ground_truth, label_frame
+
+    ep = ds.episode(episode_id)
+    vattrs = ep.view_attrs(view)
+    names = {n for n, _ in ep.group[f"views/{view}"].arrays()}
+    if depth_kind == "stereo" and "stereo_depth" not in names:
+        raise ContactArtError(
+            f"episode {episode_id} view {view} has no stereo_depth: render with --stereo d415, or use --depth clean"
+        )
+    meta = ds.asset_meta(ep.attrs["asset_id"])
+    links = ep.attrs["link_names"]
+    K = np.asarray(vattrs["intrinsics"], dtype=np.float64)
+    E = np.asarray(vattrs["extrinsics"], dtype=np.float64)
+    seg_a, clean_a = ep.array(f"views/{view}/segmentation"), ep.array(f"views/{view}/depth")
+    depth_a = ep.array(f"views/{view}/stereo_depth") if depth_kind == "stereo" else clean_a
+    link_pose, qpos = ep["sim/link_pose"], ep["sim/qpos"]
+    pose, shape, trans = ep["sim/hand_pose"], ep["sim/hand_shape"], ep["sim/hand_trans"]
+    keypoints = ep["sim/hand_keypoints"]
+    verts = hand_vertices(model, pose, shape, trans)
+    with torch.no_grad():
+        rest = HandLayer(model, dtype=torch.float64)(torch.zeros(1, 48, dtype=torch.float64),
+                                                      torch.as_tensor(shape[None].astype(np.float64)))
+    rest_wrist = rest.joints[0, 0].numpy()
+    seed = _stable_seed(episode_id, view, depth_kind, n_points)
+    rng = np.random.default_rng(seed)
+    frames = []
+    for t in range(int(ep.attrs["n_frames"])):
+        cloud = label_frame(seg=seg_a[t], clean_depth=clean_a[t], depth=depth_a[t], intrinsics=K, extrinsics=E,
+                            link_pose_t=link_pose[t], meta=meta, link_names=links, hand_verts=verts[t],
+                            hand_faces=np.asarray(model.f), n_points=n_points, threshold=threshold, rng=rng)
+        gt = frame_ground_truth(extrinsics=E, link_pose_t=link_pose[t], meta=meta, link_names=links,
+                                qpos_t=qpos[t], hand_pose_t=pose[t], hand_trans_t=trans[t],
+                                hand_keypoints_t=keypoints[t], rest_wrist=rest_wrist)
+        frames.append({**cloud, **gt})
+    arrays = {k: np.stack([f[k] for f in frames]) for k in frames[0] if k != "part_valid"}
+    arrays["part_valid"] = frames[0]["part_valid"]
+    attrs = {
+        "kind": "pointcloud",
+        "view": view,
+        "depth": depth_kind,
+        "points": int(n_points),
+        "threshold": float(threshold),
+        "seed": seed,
+        "hand_model": dict(ds.hand_model or {}),
+        "intrinsics": K.tolist(),
+        "padded_frames": int((arrays["valid"] < n_points).sum()),
+    }
+    return attrs, arrays
+
+
 def label_contacts(
     path: str | os.PathLike,
     *,
     threshold: float = 0.005,
     surface_samples: int | str = "auto",
+    points: int = 1024,
+    depth: str = "stereo",
     episodes: str | None = None,
     progress: bool = True,
 ) -> LabelSummary:
-    """Compute object-level contact maps for the dataset's episodes; skips episodes already labelled."""
+    """Object-level contact maps for every episode, and labelled point clouds for every rendered view;
+    skips what is already labelled."""
     from contactart_data.hand import hand_model_identity, load_hand_model
 
     if not threshold > 0:
         raise ContactArtError(f"--threshold must be > 0 m, got {threshold}")
     surface_samples = parse_samples(surface_samples)
+    if depth not in ("stereo", "clean", "both"):
+        raise ContactArtError(f"--depth must be stereo, clean or both, got {depth!r}")
+    if points < 1:
+        raise ContactArtError(f"--points must be >= 1, got {points}")
+    depth_kinds = ["stereo", "clean"] if depth == "both" else [depth]
     ds = Dataset.open(path)
     name = labelset_name(threshold, surface_samples)
     summary = LabelSummary(name)
@@ -133,13 +210,22 @@ def label_contacts(
         )
     todo = [e for e in ids if name not in ds.episode(e).label_sets()]
     summary.skipped = len(ids) - len(todo)
+    cloud_todo = []
+    for eid in ids:
+        ep = ds.episode(eid)
+        present = set(ep.label_sets())
+        for view in ep.view_ids():
+            for kind in depth_kinds:
+                set_name = pointcloud_set_name(view, kind, points, threshold)
+                if set_name not in present:
+                    cloud_todo.append((eid, view, kind, set_name))
     pooled: dict[str, list[int]] = {}
     start = time.perf_counter()
     columns = [TextColumn("[bold]label"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
     with tempfile.TemporaryDirectory(prefix="contactart-label-") as cache, Progress(
         *columns, disable=not progress
     ) as bar:
-        job = bar.add_task("label", total=len(todo))
+        job = bar.add_task("label", total=len(todo) + len(cloud_todo))
         for eid in todo:
             attrs, arrays = label_episode(ds, eid, threshold, surface_samples, Path(cache), model)
             with ds.write(f"label {name} {eid}") as batch:
@@ -151,6 +237,13 @@ def label_contacts(
             agg[1] += attrs["agreement"]["physics_contacts"]
             summary.labelled += 1
             summary.frames += int(arrays["contact"].shape[0])
+            bar.update(job, advance=1)
+        for eid, view, kind, set_name in cloud_todo:
+            attrs, arrays = label_view(ds, eid, view, kind, points, threshold, model)
+            with ds.write(f"label {set_name} {eid}") as batch:
+                batch.add_labels(eid, set_name, attrs, arrays)
+            summary.clouds += 1
+            summary.cloud_frames += int(arrays["points"].shape[0])
             bar.update(job, advance=1)
     summary.seconds = time.perf_counter() - start
     summary.agreement = {c: (m / n if n else float("nan")) for c, (m, n) in pooled.items()}

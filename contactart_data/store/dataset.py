@@ -91,9 +91,11 @@ def _is_image(shape: tuple[int, ...]) -> bool:
     return len(shape) >= _IMAGE_NDIM and shape[0] > 0 and int(np.prod(shape[1:])) >= 4096
 
 
-def chunk_layout(shape: tuple[int, ...]) -> tuple[tuple[int, ...], tuple[int, ...] | None]:
-    """(chunks, shards) used to store an array of this shape."""
-    if _is_image(shape):
+def chunk_layout(
+    shape: tuple[int, ...], per_frame: bool = False
+) -> tuple[tuple[int, ...], tuple[int, ...] | None]:
+    """(chunks, shards) used to store an array of this shape; `per_frame` chunks any [T, ...] array by frame."""
+    if _is_image(shape) or (per_frame and len(shape) >= 2 and shape[0] > 0):
         return (1, *shape[1:]), (min(shape[0], FRAMES_PER_SHARD), *shape[1:])
     return tuple(max(1, s) for s in shape), None
 
@@ -535,7 +537,8 @@ class WriteBatch:
         check_attrs(attrs, specs[kind].attrs_schema, lwhere)
         prepared = _prepare_group(specs[kind].arrays, arrays, lwhere, {"T": int(group.attrs["n_frames"])})
         label_group = self.root.create_group(lwhere)
-        _write_arrays(label_group, prepared)
+        # Point clouds are read one (view, frame) sample at a time by the loaders: chunk them by frame.
+        _write_arrays(label_group, prepared, per_frame=kind == "pointcloud")
         label_group.attrs.update(attrs)
         return True
 
@@ -584,9 +587,9 @@ def _prepare_group(
     return {name: prepare_array(specs[name], arrays[name], dims, f"{where}/{name}") for name in sorted(arrays)}
 
 
-def _write_arrays(group: zarr.Group, arrays: dict[str, np.ndarray]) -> None:
+def _write_arrays(group: zarr.Group, arrays: dict[str, np.ndarray], per_frame: bool = False) -> None:
     for name, arr in arrays.items():
-        chunks, shards = chunk_layout(arr.shape)
+        chunks, shards = chunk_layout(arr.shape, per_frame)
         out = group.create_array(
             name,
             shape=arr.shape,

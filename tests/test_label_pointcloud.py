@@ -1,0 +1,98 @@
+"""Labelled partial point clouds from real rendered views: NOCS, stereo labels from clean geometry, GT, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from contactart_data.conventions.camera import backproject
+from contactart_data.conventions.nocs import box_corners, nocs_to_points
+from contactart_data.hand import load_hand_model
+from contactart_data.label import label_contacts
+from contactart_data.label.stage import label_view, pointcloud_set_name
+from contactart_data.record.stage import record_dataset
+from contactart_data.render.stage import RenderOptions, render_dataset
+from contactart_data.store import Dataset, validate
+
+POINTS, THRESHOLD = 512, 0.005
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory, renderer):
+    path = tmp_path_factory.mktemp("pc") / "ds"
+    record_dataset(path, "laptop", instances=[0], episodes_per_instance=1, fps=5.0, progress=False)
+    render_dataset(path, RenderOptions(views=1, width=160, height=120, stereo_width=424), progress=False)
+    summary = label_contacts(path, points=POINTS, depth="both", progress=False)
+    assert summary.clouds == 2  # one view x (stereo, clean)
+    return path
+
+
+def _sets(path):
+    ds = Dataset.open(path)
+    eid = ds.episode_ids()[0]
+    ep = ds.episode(eid)
+    clean = ep.group[f"labels/{pointcloud_set_name('0', 'clean', POINTS, THRESHOLD)}"]
+    stereo = ep.group[f"labels/{pointcloud_set_name('0', 'stereo', POINTS, THRESHOLD)}"]
+    return ds, ep, clean, stereo
+
+
+def test_nocs_of_clean_points_round_trip(rendered):
+    ds, ep, clean, _ = _sets(rendered)
+    meta = ds.asset_meta(ep.attrs["asset_id"])
+    parts = {p["link"]: p for p in meta["parts"]}
+    links = ep.attrs["link_names"]
+    seg, nocs, points = clean["seg"][...], clean["nocs"][...], clean["points"][...]
+    rot, trans = clean["part_rot"][...], clean["part_trans"][...]
+    checked = 0
+    for t in range(len(seg)):
+        for i, name in enumerate(links):
+            mask = seg[t] == 2 + i
+            if not mask.any():
+                continue
+            n = nocs[t][mask].astype(np.float64)
+            assert n.min() >= -1e-4 and n.max() <= 1 + 1e-4, (t, name)
+            pose = np.eye(4)
+            pose[:3, :3], pose[:3, 3] = rot[t, i], trans[t, i]
+            back = nocs_to_points(n, np.asarray(parts[name]["nocs"]["center"]), np.float64(parts[name]["nocs"]["scale"]),
+                                  pose=pose)
+            err = np.linalg.norm(back - points[t][mask], axis=1)
+            assert err.max() < 1e-3, (t, name, err.max())
+            checked += mask.sum()
+    assert checked > 1000
+
+
+def test_stereo_points_carry_sensor_error_and_clean_labels(rendered):
+    _, ep, _, stereo = _sets(rendered)
+    K = np.asarray(stereo.attrs["intrinsics"])
+    seg_img, depth_img, sdepth = ep["views/0/segmentation"], ep["views/0/depth"], ep["views/0/stereo_depth"]
+    pixel, seg, points = stereo["pixel"][...], stereo["seg"][...], stereo["points"][...]
+    w = seg_img.shape[2]
+    for t in range(len(pixel)):
+        v, u = np.divmod(pixel[t], w)
+        assert np.array_equal(seg[t], seg_img[t][v, u])  # labels from the clean segmentation
+        clean_pts = backproject(depth_img[t], K)[v, u]
+        stereo_pts = backproject(sdepth[t], K)[v, u]
+        assert np.allclose(points[t], stereo_pts, atol=1e-6)
+        # The offset from the clean point is along the pixel's ray, by the sensor's depth error only.
+        ray = clean_pts / clean_pts[:, 2:3]
+        expected = ray * (sdepth[t][v, u] - depth_img[t][v, u])[:, None]
+        assert np.allclose(points[t] - clean_pts, expected, atol=1e-5)
+    assert (np.abs(sdepth[...] - depth_img[...])[(sdepth[...] > 0) & (depth_img[...] > 0)] > 0).any()
+
+
+def test_ground_truth_boxes_and_determinism(rendered):
+    ds, ep, clean, _ = _sets(rendered)
+    meta = ds.asset_meta(ep.attrs["asset_id"])
+    parts = {p["link"]: p for p in meta["parts"]}
+    boxes, rot, trans, valid = clean["boxes"][...], clean["part_rot"][...], clean["part_trans"][...], clean["part_valid"][...]
+    for i, name in enumerate(ep.attrs["link_names"]):
+        if not valid[i]:
+            continue
+        corners = box_corners(np.asarray(parts[name]["box"]["center"]), np.asarray(parts[name]["box"]["extents"]))
+        posed = np.einsum("tij,kj->tki", rot[:, i], corners) + trans[:, i, None, :]
+        assert np.abs(posed - boxes[:, i]).max() < 1e-5
+    attrs, arrays = label_view(ds, ep.episode_id, "0", "clean", POINTS, THRESHOLD, load_hand_model())
+    for name, value in arrays.items():
+        assert np.array_equal(clean[name][...], value), name
+    assert (clean["seg"][...] >= 2).any() and (clean["seg"][...] == 1).any()  # object and hand in the cloud
+    validate(rendered)
