@@ -86,6 +86,7 @@ def test_labels_agree_with_physics(recorded):
 def test_relabel_is_deterministic_and_resumes(recorded, tmp_path):
     ds = Dataset.open(recorded)
     eid = ds.episode_ids()[0]
+    label_contacts(recorded, threshold=THRESHOLD, episodes=eid, progress=False)  # present or made now
     first = label_contacts(recorded, threshold=0.01, episodes=eid, progress=False)
     assert first.labelled == 1
     again = label_contacts(recorded, threshold=0.01, episodes=eid, progress=False)
