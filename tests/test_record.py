@@ -87,18 +87,9 @@ def test_scripted_success_per_category(category, hand_model, tmp_path):
     assert rates["contact"] >= 0.3, rates  # hand-object contacts in at least 30% of frames after the grasp
 
 
-# Known gap (issue 5 stays open): measured 2026-12-14, pass 0.6 / 0.0 / 0.8 with minimum openings 0.38 / 0 / 0.31.
-# strict: when the scripted operator learns PartNet handles these start passing and must be un-marked.
-_PARTNET_GAP = pytest.mark.xfail(strict=True, reason="scripted operator not yet tuned for PartNet-Mobility handles")
-
-
 @pytest.mark.parametrize(
     "object_id, category",
-    [
-        pytest.param("10211", "laptop", marks=_PARTNET_GAP),
-        pytest.param("40147", "drawer", marks=_PARTNET_GAP),
-        pytest.param("7310", "microwave", marks=_PARTNET_GAP),
-    ],
+    [("10211", "laptop"), ("40147", "drawer"), ("7310", "microwave")],
 )
 def test_scripted_on_partnet_objects(object_id, category, partnet_dir, hand_model, tmp_path):
     from contactart_data.assets import import_partnet

@@ -10,7 +10,7 @@ import numpy as np
 
 from contactart_data.hand.model import HandModel, hand_model_identity
 from contactart_data.record import qa
-from contactart_data.record.scene import FrameState, RecordScene
+from contactart_data.record.scene import GRASP_GAINS, PRESS_GAINS, FrameState, RecordScene
 from contactart_data.record.scripted import ScriptedOperator, ScriptedParams, sample_params
 from contactart_data.record.trajectory import Trajectory
 
@@ -67,10 +67,13 @@ def record_episode(
     shape = np.zeros(10)
     if trajectory is not None and trajectory.hand_shape is not None:
         shape = np.asarray(trajectory.hand_shape, dtype=np.float64)
-    scene = RecordScene(asset_dir, meta, hand_model, shape, sim_hz)
+    params = None
+    if operator == "scripted":
+        params = scripted_params if scripted_params is not None else sample_params(meta, rng, asset_dir)
+    gains = PRESS_GAINS if params is not None and params.grasp == "press" else GRASP_GAINS
+    scene = RecordScene(asset_dir, meta, hand_model, shape, sim_hz, gains=gains)
     qa_config = qa_config or qa.QAConfig()
     if operator == "scripted":
-        params = scripted_params if scripted_params is not None else sample_params(meta, rng)
         program = ScriptedOperator(meta, params, scene.hand.keypoints, scene.hand.rest_joints[0])
         duration = program.t_end
         target_link = params.target_link
@@ -97,6 +100,9 @@ def record_episode(
     target_links = {target_index} | {
         i for i, name in enumerate(scene.link_names) if _parent_chain(meta, name, target_link)
     }
+    joint_index = scene.joint_names.index(
+        next(p["joint"]["name"] for p in meta["parts"] if p["link"] == target_link)
+    )
     n_frames = int(np.floor(duration * fps + 1e-6)) + 1  # + 1e-6: 123.99999 frames of float time are 124
     frames: list[FrameState] = []
     dt = 1.0 / sim_hz
@@ -106,9 +112,14 @@ def record_episode(
         while step * dt < t_frame - 1e-9:
             t = step * dt
             if program is not None and program.phase(t) == "close":
-                touching = {int(c[10]) for c in scene.contacts() if int(c[11]) in target_links}
+                # Proximity within PhysX's contact offset (its speculative points) tells the fingers to stop.
+                near = scene.contacts(max_separation=np.inf)
+                touching = {int(c[10]) for c in near if int(c[11]) in target_links}
                 if len(touching - {0}) < 2 or program.closure < program.min_closure:
                     program.closure = min(1.0, program.closure + dt / program.params.close_time)
+            if program is not None:
+                # The operator sees the part: a friction grip is carried along with it, not ahead of it.
+                program.q_seen = float(scene.object.get_qpos()[joint_index])
             pose, trans = command(t)
             scene.hand.set_target(pose, trans)
             scene.step(1)
@@ -116,9 +127,6 @@ def record_episode(
         frames.append(scene.state())
     arrays = _stack(frames, shape)
     arrays["sim/time"] = np.arange(n_frames, dtype=np.float64) / fps
-    joint_index = scene.joint_names.index(
-        next(p["joint"]["name"] for p in meta["parts"] if p["link"] == target_link)
-    )
     lo, hi = np.asarray(meta["bbox"]["min"]), np.asarray(meta["bbox"]["max"])
     reasons = qa.check_episode(
         arrays["sim/qpos"], scene.qlimits, joint_index, arrays["sim/hand_keypoints"], (lo, hi),

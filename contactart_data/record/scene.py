@@ -15,8 +15,15 @@ from contactart_data.hand.sim_hand import DriveGains, SimHand
 # Passive joint behaviour of the object: a little friction and damping, as real hinges and runners have.
 JOINT_FRICTION = 0.02
 JOINT_DAMPING = 0.3
+# PhysX also reports speculative contact points up to its contact offset (a centimetre or two) away; only
+# points this close are touching and are recorded as contacts.
+CONTACT_SEPARATION = 0.001
 # Fingers stiffer than SimHand's tracking defaults, so a hooked grasp holds while pulling a part open.
 GRASP_GAINS = DriveGains(finger_stiffness=40.0, finger_damping=0.4, finger_force_limit=20.0)
+# A friction grip (the scripted "press" on a solid handle): the fingers are braced, as a person stiffens them to
+# press down on something and drag it. With the softer gains the fingertip stays put by friction while the
+# fingers bend ~1 cm under the drag, and it ends up sliding off a 2 cm handle.
+PRESS_GAINS = DriveGains(finger_stiffness=150.0, finger_damping=0.4, finger_force_limit=20.0)
 
 
 @dataclass
@@ -36,7 +43,15 @@ class FrameState:
 class RecordScene:
     """A SAPIEN physics scene holding the object (fixed base, canonical frame = world) and a SimHand."""
 
-    def __init__(self, asset_dir: Path, meta: dict, hand_model: HandModel, hand_shape: np.ndarray, sim_hz: float):
+    def __init__(
+        self,
+        asset_dir: Path,
+        meta: dict,
+        hand_model: HandModel,
+        hand_shape: np.ndarray,
+        sim_hz: float,
+        gains: DriveGains = GRASP_GAINS,
+    ):
         self.scene = sapien.Scene()
         self.scene.set_timestep(1.0 / sim_hz)
         self.meta = meta
@@ -53,7 +68,7 @@ class RecordScene:
         self.qlimits = np.where(np.isfinite(limits), limits, np.array([0.0, 2 * np.pi]))
         rest = np.array([meta["rest_qpos"].get(n, 0.0) for n in self.joint_names])
         self.object.set_qpos(rest.astype(np.float32))
-        self.hand = SimHand(self.scene, hand_model, hand_shape, gains=GRASP_GAINS)
+        self.hand = SimHand(self.scene, hand_model, hand_shape, gains=gains)
         self._hand_link = {self.hand.link_by_joint[j].entity: j for j in range(16)}
         self._object_link = {link.entity: i for i, link in enumerate(self.object.links)}
 
@@ -62,9 +77,9 @@ class RecordScene:
         for _ in range(n):
             self.scene.step()
 
-    def contacts(self) -> np.ndarray:
+    def contacts(self, max_separation: float = CONTACT_SEPARATION) -> np.ndarray:
         """Hand-object contacts of the last step as rows [position, normal (object to hand), impulse, separation,
-        hand link, object link, 0]."""
+        hand link, object link, 0]; points farther apart than `max_separation` are left out."""
         rows = []
         for contact in self.scene.get_contacts():
             a, b = (body.entity for body in contact.bodies)
@@ -75,6 +90,8 @@ class RecordScene:
             else:
                 continue
             for point in contact.points:
+                if point.separation > max_separation:
+                    continue
                 # PhysX normals point from body 0 to body 1; store them from the object into the hand.
                 normal = sign * np.asarray(point.normal, dtype=np.float64)
                 rows.append([*point.position, *normal, *point.impulse, point.separation, hand, obj, 0.0])

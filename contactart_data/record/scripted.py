@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -49,7 +50,8 @@ class ScriptedParams:
     """Everything the seed decides about one scripted episode; stored in the episode attributes."""
 
     target_link: str
-    grasp: str  # "hook_under" (horizontal bar or edge: fingers curl up) or "hook_side" (vertical bar)
+    grasp: str  # "hook_under" (horizontal bar or edge: fingers curl up), "hook_side" (vertical bar) or "press"
+    # (a solid handle with no finger gap: the fingertips press on it and drag it by friction)
     approach_distance: float
     approach_time: float
     close_time: float
@@ -74,8 +76,92 @@ def movable_parts(meta: dict) -> list[dict]:
     ]
 
 
-def sample_params(meta: dict, rng: np.random.Generator) -> ScriptedParams:
-    """Sample the variety of one episode: target part, grasp, timing, opening, hesitation and wrist path."""
+FINGER_CLEARANCE = 0.004  # m: half the thickness of free space a fingertip needs to get behind a handle
+
+
+def _collision_hulls(asset_dir: Path, meta: dict) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Every collision element of the object at rest, as PhysX sees it: (A, b, aabb [2, 3]) with the convex
+    set {x: A x + b <= 0} (a mesh is its convex hull, a box its box), in the canonical frame."""
+    import trimesh
+    from scipy.spatial import ConvexHull
+
+    from contactart_data.assets.mesh import load_mesh_file
+    from contactart_data.assets.urdf import link_poses, read_urdf
+
+    robot = read_urdf(Path(asset_dir) / meta["urdf"])
+    poses = link_poses(robot, meta.get("rest_qpos"))
+    hulls = []
+    for link in robot.links:
+        for geom in link.collisions:
+            if geom.kind == "mesh":
+                points = np.asarray(load_mesh_file(Path(asset_dir) / geom.filename).vertices) * geom.size
+            else:
+                points = np.asarray(trimesh.creation.box(extents=geom.size).vertices)
+            pose = poses[link.name] @ geom.origin
+            points = points @ pose[:3, :3].T + pose[:3, 3]
+            try:
+                eq = ConvexHull(points).equations
+            except Exception:  # flat or degenerate element (QhullError): it encloses no volume
+                continue
+            hulls.append((eq[:, :3], eq[:, 3], np.stack([points.min(0), points.max(0)])))
+    return hulls
+
+
+def handle_has_gap(asset_dir: Path, meta: dict, part: dict) -> bool:
+    """Whether a fingertip can get behind the part's handle: a bar on posts, a knob's head or a pull's lip leaves
+    free space between the grasped region and the face it stands on; a solid block (common in PartNet-Mobility,
+    where each mesh collides as its convex hull) leaves none, and a hook there only pushes the part shut.
+
+    Tested on the collision geometry at rest, in the slice through the handle's centre spanned by the approach
+    and the across-bar direction: free space shrunk by FINGER_CLEARANCE, flood-filled from in front of the
+    handle, must reach a point directly behind material of the handle, within 1.5 cm of the target box's back."""
+    from scipy import ndimage
+
+    target = part["interaction_target"]
+    center = np.asarray(target["center"], dtype=np.float64)
+    extents = np.asarray(target["extents"], dtype=np.float64)
+    approach = np.asarray(target["approach"], dtype=np.float64)
+    across = extents * (1.0 - np.abs(approach))
+    bar = np.eye(3)[int(np.argmax(across))]
+    side = np.cross(bar, approach)
+    side /= np.linalg.norm(side)
+    depth, thickness = float(extents @ np.abs(approach)), float(extents @ np.abs(side))
+    step = 0.001
+    u = np.arange(-(0.5 * depth + 0.03), 0.5 * depth + 0.04, step)  # along -approach: out of the object
+    v = np.arange(-(0.5 * thickness + 0.04), 0.5 * thickness + 0.04 + step / 2, step)
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    points = center - np.outer(uu.ravel(), approach) + np.outer(vv.ravel(), side)
+    lo, hi = points.min(0), points.max(0)
+    solid = np.zeros(len(points), dtype=bool)
+    handle = np.zeros(len(points), dtype=bool)
+    box = (np.abs(points - center) <= extents / 2 + 1e-9).all(axis=1)
+    for a, b, aabb in _collision_hulls(asset_dir, meta):
+        if (aabb[0] > hi).any() or (aabb[1] < lo).any():
+            continue
+        inside = (points @ a.T + b <= 1e-9).all(axis=1)
+        solid |= inside
+        handle |= inside & box
+    solid = solid.reshape(uu.shape)
+    handle = handle.reshape(uu.shape)
+    radius = int(round(FINGER_CLEARANCE / step))
+    disk = np.hypot(*np.mgrid[-radius : radius + 1, -radius : radius + 1]) <= radius
+    free = ~ndimage.binary_dilation(solid, structure=disk)
+    labels, _ = ndimage.label(free)
+    outside = set(np.unique(labels[-1, :])) - {0}  # the free space in front of the handle
+    reachable = np.isin(labels, list(outside))
+    # Directly behind the handle: deeper than its front-most material in the same across-bar column.
+    behind = np.zeros_like(free)
+    for j in np.flatnonzero(handle.any(axis=0) & (np.abs(v) < 0.5 * thickness)):
+        front = int(np.flatnonzero(handle[:, j]).max())
+        behind[:front, j] = True
+    behind &= (uu >= -(0.5 * depth + 0.015))
+    return bool((reachable & behind).any())
+
+
+def sample_params(meta: dict, rng: np.random.Generator, asset_dir: Path | None = None) -> ScriptedParams:
+    """Sample the variety of one episode: target part, grasp, timing, opening, hesitation and wrist path.
+
+    With `asset_dir`, a handle with no finger gap behind it (see `handle_has_gap`) is pressed, not hooked."""
     parts = movable_parts(meta)
     if not parts:
         from contactart_data.errors import AssetError
@@ -85,6 +171,8 @@ def sample_params(meta: dict, rng: np.random.Generator) -> ScriptedParams:
     target = part["interaction_target"]
     across = np.asarray(target["extents"]) * (1.0 - np.abs(np.asarray(target["approach"])))
     grasp = "hook_under" if int(np.argmax(across)) != 2 else "hook_side"
+    if asset_dir is not None and target["kind"] == "handle" and not handle_has_gap(asset_dir, meta, part):
+        grasp = "press"
     return ScriptedParams(
         target_link=part["link"],
         grasp=grasp,
@@ -147,11 +235,56 @@ class ScriptedOperator:
         # edges are held by pressing and friction.
         self._handle = target["kind"] == "handle"
         self._edge = target["kind"].endswith("edge")
+        self._press = params.grasp == "press"
+        if self._edge:
+            # Across an edge, wrist jitter is at most a quarter of its thickness: a laptop lid is 8 mm thick.
+            jitter = np.asarray(params.wrist_jitter) * [0, 1, 1]
+            off = jitter - bar * (bar @ jitter)
+            limit = 0.25 * float(extents @ np.abs(np.cross(bar, self.approach)))
+            self.center = np.asarray(target["center"], dtype=np.float64) + bar * (bar @ jitter)
+            self.center += off * min(1.0, limit / max(float(np.linalg.norm(off)), 1e-12))
+        self._press_dir = np.zeros(3)
+        self._press_travel = 0.0
+        if self._press:
+            # A solid handle (no gap to hook into): the fingertips, curled into a claw, come down on one face of
+            # it and press. The press is across the part's motion where it can be (down onto a drawer pull,
+            # toward a door's hinge), so the joint takes the normal force and friction at the fingertips drags the
+            # part along; where the face itself faces the motion, the fingertips simply push.
+            across_axis = np.cross(bar, self.approach)
+            across_axis /= np.linalg.norm(across_axis)
+            motion = self._motion_direction()
+            if abs(across_axis @ motion) > 0.5:
+                press = across_axis * np.sign(across_axis @ motion)
+            elif self.joint["type"] != "prismatic":
+                axis = np.asarray(self.joint["axis"], dtype=np.float64)
+                rel = np.asarray(self.joint["origin"], dtype=np.float64) - self.center
+                to_hinge = rel - axis * (rel @ axis)
+                press = across_axis * (np.sign(across_axis @ to_hinge) or 1.0)
+            elif abs(across_axis @ up) > 0.5:
+                press = -across_axis * np.sign(across_axis @ up)  # down onto the handle
+            else:
+                press = across_axis * params.finger_side
+            curl = press
+            # Wrist jitter only along the handle: across it a centimetre decides whether the pads touch at all.
+            jitter = np.asarray(params.wrist_jitter) * [0, 1, 1]
+            self.center = np.asarray(target["center"], dtype=np.float64) + bar * (bar @ jitter)
+            world_basis = np.stack([self.approach, curl, np.cross(self.approach, curl)], axis=1)
+            self.rotation = world_basis @ hand_basis.T
+            thickness = float(extents @ np.abs(curl))
+            self._press_dir = curl
+            # From 4 mm clear to 24 mm into the face: the compliant wrist and finger drives then press ~15 N.
+            self._press_travel = 0.028
         pre_pose = np.zeros(48)
         pre_pose[3:] = self.finger_pose(0.0)
         tips = (keypoints_fn(pre_pose, np.zeros(3))[[8, 12, 16]] - self.rest_wrist) @ self.rotation.T
         mean_tip = tips.mean(axis=0)
-        if self._edge:
+        if self._press:
+            # The deepest fingertip (the middle one) over the middle of the handle's depth, so the knuckles clear
+            # the rims that stand out around handles; the lowest fingertip 4 mm clear of the face before the press
+            # (fingertip keypoints lie on the skin at the tip: on a claw, the lowest point of each fingertip).
+            reach = -float((tips @ self.approach).max() - mean_tip @ self.approach)
+            below = curl @ self.center - 0.5 * thickness - 0.004 - float((tips @ curl).max())
+        elif self._edge:
             # Nothing is behind an edge: the straight fingertips are aimed just below and in front of it, so
             # they end up pressing the front faces; moving along the part's arc drags the edge up by friction
             # until the curled tips get under it.
@@ -183,8 +316,25 @@ class ScriptedOperator:
         self.t_end = self.t_withdraw + 0.5
         self.closure = 0.0  # 0 pre-shape .. 1 fully closed; set by the recorder from contacts
         # Hooks and grips curl firmly; on an edge the fingers stop at the first two contacts.
-        self.min_closure = 0.0 if self._edge else 0.7
+        self.min_closure = 0.0 if self._edge else (1.0 if self._press else 0.7)
         self.q_target = lo
+        # The target joint's value as last observed by the recorder (None: open loop). Presses and edge lifts
+        # hold on by friction: they lead the part by at most `_lead` (1.5 cm at the target) along its path, so
+        # the fingertips stay on it when it lags. This makes `command` stateful: call it with increasing t.
+        self.q_seen: float | None = None
+        self._q_cmd = lo
+        radius = np.linalg.norm(np.cross(np.asarray(self.joint["axis"], dtype=np.float64),
+                                         self.center - np.asarray(self.joint["origin"], dtype=np.float64)))
+        lead = 0.015
+        self._lead = lead if self.joint["type"] == "prismatic" else lead / max(float(radius), 0.05)
+
+    def _motion_direction(self) -> np.ndarray:
+        """Unit direction the target centre moves in as the part starts to open."""
+        axis = np.asarray(self.joint["axis"], dtype=np.float64)
+        if self.joint["type"] == "prismatic":
+            return axis / np.linalg.norm(axis)
+        step = np.cross(axis, self.center - np.asarray(self.joint["origin"], dtype=np.float64))
+        return step / max(np.linalg.norm(step), 1e-9)
 
     def _trans_for(self, local_point: np.ndarray, world_point: np.ndarray) -> np.ndarray:
         # MANO: x_world = R (x - J0) + J0 + trans, with J0 the wrist joint at rest.
@@ -195,12 +345,15 @@ class ScriptedOperator:
         euler = np.zeros((16, 3))
         # Straight fingers slide under a bar on the way in; closing curls them into the gap behind it.
         pre, full = (0.1, 0.9) if self._edge else (0.0, 1.0)
+        if self._press:
+            pre = full = 0.4  # a claw: the fingertip pads come down on the handle, the knuckles stay in front
         flex = pre + (full - pre) * closure
         for j in _FINGERS:
             lo, hi = JOINT_LIMITS[j, 2]
             euler[j, 2] = np.clip(flex * (0.8 if j in (3, 6, 9, 12) else 1.0), lo, hi)
+        thumb = 0.3 if self._press else 0.3 + 0.3 * closure
         for j in _THUMB:
-            euler[j] = np.clip([0.2, 0.2, 0.3 + 0.3 * closure], JOINT_LIMITS[j, :, 0], JOINT_LIMITS[j, :, 1])
+            euler[j] = np.clip([0.2, 0.2, thumb], JOINT_LIMITS[j, :, 0], JOINT_LIMITS[j, :, 1])
         return _euler_to_aa(euler[1:])
 
     def phase(self, t: float) -> str:
@@ -221,6 +374,11 @@ class ScriptedOperator:
         lo = self.joint["limits"][0] if self.joint["limits"] else 0.0
         rot, trans = self.rotation, self.grasp_trans
         closure = self.closure
+        if self._press and phase != "approach":
+            held = closure
+            if phase in ("release", "withdraw"):
+                held = max(0.0, closure * (1 - (t - self.t_release) / self.params.release_time))
+            trans = trans + self._press_dir * self._press_travel * held
         q = lo
         if phase == "approach":
             s = min_jerk(t / self.t_close)
@@ -232,6 +390,13 @@ class ScriptedOperator:
             if move > hes_start:
                 move = max(hes_start, move - self.params.hesitation)
             q = lo + (self.q_open - lo) * min_jerk(move / self.params.open_time)
+            if (self._press or self._edge) and self.q_seen is not None:
+                # Never ahead of the part by more than the lead (a friction grip would slide off), never back
+                # along the path once moved; a lid flicked ahead of the plan is followed, not left to swing.
+                q = max(min(q, self.q_seen + self._lead), self._q_cmd)
+                if self._edge and phase == "open":
+                    q = max(q, self.q_seen - self._lead)
+            self._q_cmd = q
             motion = part_motion(self.joint, q)
             grasp = np.eye(4)
             grasp[:3, :3] = rot
