@@ -1,9 +1,8 @@
 #!/usr/bin/env bash
-# `make demo`: the main job on the embedded default. Until recording lands: a generated dataset through the store API.
+# `make demo`: the quickstart recipe, end to end (record, render, label, tag), then validate.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-OUT=${DEMO_OUT:-data/demo}
-.venv/bin/python -m contactart_data.store.synthetic "$OUT"
+OUT=${DEMO_OUT:-data/quickstart}
+.venv/bin/contactart run recipes/quickstart.yaml --out "$OUT"
 .venv/bin/contactart validate "$OUT"
 .venv/bin/contactart info "$OUT"
-echo "history: .venv/bin/contactart log $OUT"

@@ -19,6 +19,7 @@ _STAGE_COMMANDS: list[tuple[str, str]] = [
     ("contactart_data.render.cli", "commands"),
     ("contactart_data.label.cli", "commands"),
     ("contactart_data.view.cli", "commands"),
+    ("contactart_data.recipe.cli", "commands"),
 ]
 
 

@@ -1,0 +1,175 @@
+"""Recipes: one YAML file names every stage and its parameters; `run` executes them in order, resumably."""
+
+from __future__ import annotations
+
+import copy
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import yaml
+
+from contactart_data.errors import ContactArtError
+from contactart_data.store.schema import load_json_schema
+
+
+class RecipeError(ContactArtError):
+    """A recipe file is missing, malformed or breaks the recipe schema."""
+
+
+def _set_dotted(recipe: dict, assignment: str) -> None:
+    if "=" not in assignment:
+        raise RecipeError(f"--set {assignment!r}: use key.subkey=value")
+    key, raw = assignment.split("=", 1)
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise RecipeError(f"--set {assignment!r}: the value is not valid YAML") from None
+    node = recipe
+    parts = key.strip().split(".")
+    for part in parts[:-1]:
+        if not isinstance(node.get(part), dict):
+            node[part] = {}
+        node = node[part]
+    node[parts[-1]] = value
+
+
+def load_recipe(path: str | os.PathLike, overrides: list[str] = ()) -> dict[str, Any]:
+    """Read a recipe, apply `key.sub=value` overrides, and check it against schemas/recipe.schema.json."""
+    path = Path(path)
+    if not path.is_file():
+        raise RecipeError(f"recipe not found: {path}")
+    try:
+        recipe = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise RecipeError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(recipe, dict):
+        raise RecipeError(f"{path}: a recipe is a mapping of stages")
+    recipe = copy.deepcopy(recipe)
+    for assignment in overrides:
+        _set_dotted(recipe, assignment)
+    validator = jsonschema.Draft202012Validator(load_json_schema("recipe.schema.json"))
+    errors = sorted(validator.iter_errors(recipe), key=lambda e: list(e.absolute_path))
+    if errors:
+        err = errors[0]
+        where = ".".join(str(p) for p in err.absolute_path) or "(top level)"
+        if err.validator == "additionalProperties":
+            unknown = sorted(set(err.instance) - set(err.schema.get("properties", {})))
+            raise RecipeError(f"{path}: unknown key {where + '.' if where != '(top level)' else ''}{unknown[0]}"
+                              f" (known: {', '.join(sorted(err.schema.get('properties', {})))})")
+        raise RecipeError(f"{path}: {where}: {err.message}")
+    return recipe
+
+
+@dataclass
+class RunSummary:
+    """What `run` did, stage by stage."""
+
+    path: str
+    seconds: dict[str, float] = field(default_factory=dict)
+    episodes: int = 0
+    frames: int = 0
+    views: int = 0
+    rejected: Counter = field(default_factory=Counter)
+    size_bytes: int = 0
+    tag: str | None = None
+    first_episode: str | None = None
+
+
+def run_recipe(recipe: dict[str, Any], out: str | None = None, progress: bool = True) -> RunSummary:
+    """Run the recipe's stages in order: assets, record, render, label, tag; every stage resumes."""
+    from contactart_data.store import Dataset, validate
+
+    path = out or recipe.get("out") or f"data/{recipe['name']}"
+    seed = int(recipe.get("seed", 0))
+    assets = recipe["assets"]
+    summary = RunSummary(path=str(path))
+    if not Path(path).exists():
+        Dataset.create(path, categories=assets["categories"], split_seed=int(recipe.get("split", {}).get("seed", 0)),
+                       description=f"recipe {recipe['name']}")
+    ds = Dataset.open(path)
+    missing = [c for c in assets["categories"] if c not in ds.categories]
+    if missing:
+        raise RecipeError(f"dataset {path} was created for {ds.categories}, not {missing[0]!r}")
+
+    def timed(stage: str, fn):
+        start = time.perf_counter()
+        result = fn()
+        summary.seconds[stage] = summary.seconds.get(stage, 0.0) + time.perf_counter() - start
+        return result
+
+    # assets + record
+    from contactart_data.record.stage import record_dataset
+
+    rec = recipe.get("record") or {}
+    instances = assets.get("instances", 1)
+    indices = list(range(instances)) if isinstance(instances, int) else list(instances)
+    imported = None
+    if assets.get("partnet"):
+        imported = Path(f"{path}.assets")
+        timed("assets", lambda: _import_partnet(assets["partnet"], imported))
+    for category in assets["categories"]:
+        common = dict(
+            episodes_per_instance=int(rec.get("episodes_per_instance", 1)), operator=rec.get("operator", "scripted"),
+            input_path=rec.get("input"), seed=seed, fps=float(rec.get("fps", 15.0)),
+            sim_hz=float(rec.get("sim_hz", 240.0)), workers=int(rec.get("workers", 1)),
+            keep_failed=bool(rec.get("keep_failed", False)), max_attempts=int(rec.get("max_attempts", 3)),
+            progress=progress,
+        )
+        if indices:
+            result = timed("record", lambda c=category, kw=common: record_dataset(path, c, instances=indices, **kw))
+            summary.rejected.update(result.reasons if result.rejected else {})
+        if imported is not None and _has_category(imported, category):
+            result = timed("record", lambda c=category, kw=common: record_dataset(
+                path, c, assets_dir=str(imported), **kw))
+            summary.rejected.update(result.reasons if result.rejected else {})
+    # render
+    render = recipe.get("render")
+    if render:
+        from contactart_data.render.stage import RenderOptions, render_dataset
+
+        options = RenderOptions(**{k: v for k, v in render.items()})
+        timed("render", lambda: render_dataset(path, options, progress=progress))
+    # label
+    label = recipe.get("label")
+    if label is not None:
+        from contactart_data.label import label_contacts
+
+        timed("label", lambda: label_contacts(
+            path, threshold=float(label.get("threshold", 0.005)), surface_samples=label.get("surface_samples", "auto"),
+            points=int(label.get("points", 1024)), depth=label.get("depth", "stereo") if render and
+            render.get("stereo", "d415") != "none" else "clean", progress=progress))
+    # tag
+    ds = Dataset.open(path)
+    tag = recipe.get("tag")
+    if tag:
+        if tag not in ds.tags():
+            ds.tag(tag, message=f"recipe {recipe['name']}")
+        summary.tag = tag
+    timed("validate", lambda: validate(path))
+    info = Dataset.open(path).info()
+    summary.episodes, summary.frames, summary.views = info["episodes"], info["frames"], info["views"]
+    summary.size_bytes = info["size_bytes"]
+    ids = Dataset.open(path).episode_ids()
+    summary.first_episode = ids[0] if ids else None
+    return summary
+
+
+def _import_partnet(folders: list[str], out: Path) -> None:
+    from contactart_data.assets import import_partnet
+
+    out.mkdir(parents=True, exist_ok=True)
+    for folder in folders:
+        name = Path(folder).name
+        if not any(out.glob(f"*-pm{name}")):
+            import_partnet(folder, out)
+
+
+def _has_category(folder: Path, category: str) -> bool:
+    from contactart_data.assets import list_assets
+
+    return any(m["category"] == category for m in list_assets(folder))
