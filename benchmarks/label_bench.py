@@ -4,7 +4,9 @@ Run: .venv/bin/python benchmarks/label_bench.py [--categories laptop,drawer] [--
 Each category: one scripted episode recorded on procedural instance 0, labelled with --surface-samples auto.
 The baseline is a KD-tree query of the same posed samples against the hand's vertices (no triangles), the
 cheapest approximate distance; the ratio says what exact point-to-triangle distances cost on top of it.
-Point-cloud labelling needs rendered views (render stage) and is not measured yet.
+Point clouds: one laptop episode rendered with one 320x240 view (clean and D415 stereo depth), labelled with
+1024 points per frame-view; the baseline is the bare back-projection and sampling of the same depth images
+(no crop, no labels, no GT), in the same run.
 """
 
 from __future__ import annotations
@@ -67,6 +69,39 @@ def main() -> None:
                 base.append(len(world) / (time.perf_counter() - t))
             e, b = statistics.median(exact), statistics.median(base)
             print(f"{category:10s} {count:8d} {len(world):6d} {e:15.1f} {b:17.1f} {e / b:6.2f}")
+        pointclouds(Path(tmp), model, args.repeats)
+
+
+def pointclouds(tmp: Path, model, repeats: int) -> None:
+    """Point-cloud frame-views/s against bare back-projection of the same depth images."""
+    from contactart_data.conventions.camera import backproject
+    from contactart_data.label.stage import label_view
+    from contactart_data.render.stage import RenderOptions, render_dataset
+
+    path = tmp / "pc"
+    record_dataset(path, "laptop", instances=[0], episodes_per_instance=1, fps=5.0, progress=False, keep_failed=True)
+    render_dataset(path, RenderOptions(views=1, width=320, height=240, stereo_width=424), progress=False)
+    ds = Dataset.open(path)
+    eid = ds.episode_ids()[0]
+    ep = ds.episode(eid)
+    K = np.asarray(ep.view_attrs("0")["intrinsics"])
+    print(f"{'point clouds':14s} {'depth':>6s} {'frames':>6s} {'labelled fv/s':>14s} {'backproject fv/s':>17s} {'ratio':>6s}")
+    for kind, name in (("clean", "depth"), ("stereo", "stereo_depth")):
+        lab, base = [], []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            _, arrays = label_view(ds, eid, "0", kind, 1024, 0.005, model)
+            lab.append(len(arrays["points"]) / (time.perf_counter() - t))
+            rng = np.random.default_rng(0)
+            t = time.perf_counter()
+            depth = ep.array(f"views/0/{name}")
+            for f in range(depth.shape[0]):
+                img = depth[f]
+                pts = backproject(img, K)[img > 0]
+                pts[rng.choice(len(pts), 1024)]
+            base.append(depth.shape[0] / (time.perf_counter() - t))
+        a, b = statistics.median(lab), statistics.median(base)
+        print(f"{'laptop':14s} {kind:>6s} {len(arrays['points']):6d} {a:14.1f} {b:17.1f} {a / b:6.2f}")
 
 
 if __name__ == "__main__":
