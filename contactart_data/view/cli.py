@@ -13,7 +13,8 @@ from contactart_data.errors import ContactArtError
 @click.command("view")
 @click.argument("dataset", type=click.Path())
 @click.option("--episode", "episode_id", required=True, help="Episode id (see `contactart info DATASET --json`).")
-@click.option("--views", default=None, help="Comma-separated view names to show (default: all rendered views).")
+@click.option("--views", default=None,
+              help="Comma-separated view names to show, or 'none' (default: all rendered views).")
 @click.option("--save", "save", default=None, type=click.Path(), help="Write a .rrd file instead of opening a viewer.")
 @click.option("--spawn", is_flag=True, help="Open a native rerun viewer (needs a display).")
 @click.option("--every", default=1, show_default=True, help="Log every K-th frame (long episodes, small laptops).")
@@ -38,7 +39,10 @@ def view(dataset, episode_id, views, save, spawn, every, max_points, at) -> None
             spawn = True
         else:
             save = f"{episode_id}.rrd"
-    chosen = [v.strip() for v in views.split(",") if v.strip()] if views else None
+    if views == "none":
+        chosen = []
+    else:
+        chosen = [v.strip() for v in views.split(",") if v.strip()] if views else None
     info = view_episode(dataset, episode_id, at=at, views=chosen, save=save, spawn=spawn, every=every,
                         max_points=max_points)
     click.echo(f"logged {len(info['frames'])} frames, {len(info['views'])} views, contact map "

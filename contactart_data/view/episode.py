@@ -117,7 +117,7 @@ def log_episode(
             if len(near) > max_points:
                 near = near[np.argsort(d[near])[:max_points]]
             rec.log("world/contacts/map", rr.Points3D(world[near], colors=_heat(d[near], 4 * threshold),
-                                                       radii=0.002))
+                                                       radii=0.003))
         for view, arrays in cams.items():
             base = f"world/cameras/{view}"
             rec.log(f"{base}/image/rgb", rr.Image(arrays["rgb"][t]))
