@@ -17,10 +17,11 @@ from contactart_data.errors import ContactArtError
               help="Comma-separated view names to show, or 'none' (default: all rendered views).")
 @click.option("--save", "save", default=None, type=click.Path(), help="Write a .rrd file instead of opening a viewer.")
 @click.option("--spawn", is_flag=True, help="Open a native rerun viewer (needs a display).")
+@click.option("--serve", is_flag=True, help="Serve the episode to rerun's web viewer on localhost until Ctrl-C.")
 @click.option("--every", default=1, show_default=True, help="Log every K-th frame (long episodes, small laptops).")
 @click.option("--max-points", default=20000, show_default=True, help="Most contact-map points logged per frame.")
 @click.option("--at", default=None, metavar="TAG|SNAPSHOT", help="Read the dataset at this version.")
-def view(dataset, episode_id, views, save, spawn, every, max_points, at) -> None:
+def view(dataset, episode_id, views, save, spawn, serve, every, max_points, at) -> None:
     """Show an episode in rerun: posed part meshes and boxes, the hand, contacts, and the cameras.
 
     Without a display the default is --save EPISODE.rrd; the command that opens it is printed.
@@ -32,9 +33,9 @@ def view(dataset, episode_id, views, save, spawn, every, max_points, at) -> None
     """
     from contactart_data.view.episode import view_episode
 
-    if spawn and save:
-        raise ContactArtError("use either --spawn or --save, not both")
-    if not spawn and save is None:
+    if sum(bool(x) for x in (spawn, save, serve)) > 1:
+        raise ContactArtError("use one of --save, --spawn and --serve")
+    if not spawn and not serve and save is None:
         if os.environ.get("DISPLAY") and sys.stdout.isatty():
             spawn = True
         else:
@@ -43,12 +44,18 @@ def view(dataset, episode_id, views, save, spawn, every, max_points, at) -> None
         chosen = []
     else:
         chosen = [v.strip() for v in views.split(",") if v.strip()] if views else None
-    info = view_episode(dataset, episode_id, at=at, views=chosen, save=save, spawn=spawn, every=every,
-                        max_points=max_points)
+    info = view_episode(dataset, episode_id, at=at, views=chosen, save=save, spawn=spawn, serve=serve,
+                        every=every, max_points=max_points)
     click.echo(f"logged {len(info['frames'])} frames, {len(info['views'])} views, contact map "
                f"{info['labelset'] or '(none: run contactart label-contacts)'}")
     if save:
         click.echo(f"wrote {save}; open it with: .venv/bin/rerun {save}")
+    if serve:
+        import time
+
+        click.echo("serving to the web viewer at http://localhost:9090 (Ctrl-C stops)")
+        while True:
+            time.sleep(1)
 
 
 commands = [view]

@@ -76,7 +76,7 @@ def log_episode(
                 corners = box_corners(np.asarray(part["box"]["center"]), np.asarray(part["box"]["extents"]))
                 local = (corners - rest[:3, 3]) @ rest[:3, :3]
                 rec.log(f"world/object/{name}/box", rr.LineStrips3D(
-                    [[local[a], local[b]] for a, b in BOX_EDGES], colors=[colour], radii=0.002), static=True)
+                    [[local[a], local[b]] for a, b in BOX_EDGES], colors=[255, 230, 0], radii=0.0025), static=True)
     faces = None
     labels = None
     if labelset is None:
@@ -165,16 +165,21 @@ def view_episode(
     views: list[str] | None = None,
     save: str | None = None,
     spawn: bool = False,
+    serve: bool = False,
     every: int = 1,
     max_points: int = 20000,
 ) -> dict:
-    """Open the dataset, log one episode to a rerun recording (saved to `save`, or a spawned viewer)."""
+    """Open the dataset, log one episode to a rerun recording: saved to `save`, a spawned viewer, or served
+    to a web viewer on localhost (`serve`)."""
     ds = Dataset.open(path, at=at)
     if not ds.has_episode(episode_id):
         raise ContactArtError(f"no episode {episode_id!r} in {path}; list them with `contactart info {path} --json`")
     rec = rr.RecordingStream("contactart", recording_id=f"{Path(path).name}/{episode_id}")
     if spawn:
         rec.spawn()
+    elif serve:
+        url = rec.serve_grpc()
+        rr.serve_web_viewer(open_browser=False, connect_to=url)
     else:
         rec.save(save)
     info = log_episode(ds, episode_id, rec, views=views, every=every, max_points=max_points)
