@@ -1,0 +1,192 @@
+"""The sample index of a store at one snapshot, and the split by instance; built without touching icechunk in
+the calling process (a spawn subprocess does the reading), so that forked DataLoader workers stay safe."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from contactart_data.errors import ContactArtError
+
+SPLITS = ("train", "val", "test")
+DEFAULT_FRACTIONS = (0.8, 0.1, 0.1)
+
+
+def icechunk_runtime_live() -> bool:
+    """Whether this process has started icechunk's (tokio) runtime: forking it then hangs the child's icechunk."""
+    try:
+        tasks = os.listdir("/proc/self/task")
+    except OSError:  # not Linux: assume the worst
+        return "icechunk" in __import__("sys").modules
+    for tid in tasks:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as fh:
+                if fh.read().startswith("tokio"):
+                    return True
+        except OSError:
+            continue
+    return False
+
+
+def split_unit(split_seed: int, asset_id: str) -> float:
+    """A stable number in [0, 1) for an instance: sha256 of '<split_seed>/<asset_id>' (the same on every machine)."""
+    digest = hashlib.sha256(f"{int(split_seed)}/{asset_id}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") / 2.0**64
+
+
+def split_of(split_seed: int, asset_id: str, fractions: tuple[float, float, float] = DEFAULT_FRACTIONS) -> str:
+    """train, val or test for one instance; depends only on (seed, asset id), so appending never moves one."""
+    u = split_unit(split_seed, asset_id)
+    total = float(sum(fractions))
+    edges = np.cumsum(np.asarray(fractions, dtype=np.float64) / total)
+    for name, edge in zip(SPLITS, edges, strict=True):
+        if u < edge:
+            return name
+    return SPLITS[-1]
+
+
+def read_split_file(path: str | os.PathLike) -> dict[str, list[str]]:
+    """An explicit split file: JSON {"train": [asset ids], "val": [...], "test": [...]}."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ContactArtError(f"cannot read split file {path}: {exc}") from None
+    if not isinstance(data, dict) or not all(isinstance(v, list) for v in data.values()):
+        raise ContactArtError(f"split file {path} must be a JSON object of lists of asset ids")
+    seen: dict[str, str] = {}
+    for name, ids in data.items():
+        for a in ids:
+            if a in seen:
+                raise ContactArtError(f"split file {path}: asset {a!r} is in both {seen[a]!r} and {name!r}")
+            seen[a] = name
+    return {k: [str(a) for a in v] for k, v in data.items()}
+
+
+@dataclass
+class EpisodeIndex:
+    """What a loader needs of one episode, read once: ids, sizes, per-part statics, per-view camera."""
+
+    episode_id: str
+    category: str
+    asset_id: str
+    n_frames: int
+    views: list[str]
+    n_links: int
+    n_joints: int
+    box_center: np.ndarray  # [L, 3] rest frame
+    box_extents: np.ndarray  # [L, 3]
+    nocs_center: np.ndarray  # [L, 3]
+    hand_shape: np.ndarray  # [10]
+    intrinsics: dict[str, np.ndarray] = field(default_factory=dict)  # view -> [3, 3]
+    extrinsics: dict[str, np.ndarray] = field(default_factory=dict)  # view -> [4, 4]
+    image_keys: dict[str, list[str]] = field(default_factory=dict)  # view -> arrays present
+
+
+@dataclass
+class StoreIndex:
+    """The episodes of a store at one snapshot that carry the requested label set."""
+
+    path: str
+    snapshot_id: str
+    ref: str
+    split_seed: int
+    categories: list[str]
+    episodes: list[EpisodeIndex]
+    label_sets: dict[tuple[int, str], str]  # (episode index, view) -> label set name
+
+
+def set_name(depth: str, points: int, threshold: float, view: str) -> str:
+    """`contactart_data.label.stage.pointcloud_set_name` (same formula, checked by the tests), without importing
+    the label stage (2.5 s of imports)."""
+    return f"pc_v{view}_{depth}_n{points}_t{threshold * 1000:g}mm"
+
+
+def build_index(path: str, version: str | None, set_name_of: Any, need_labels: bool = True) -> StoreIndex:
+    """Read the index in this process (opens icechunk here). `set_name_of(view)` names the label set to use."""
+    from contactart_data.store import Dataset
+
+    ds = Dataset.open(path, at=version)
+    episodes: list[EpisodeIndex] = []
+    sets: dict[tuple[int, str], str] = {}
+    for eid in ds.episode_ids():
+        ep = ds.episode(eid)
+        a = ep.attrs
+        views = ep.view_ids()
+        present = set(ep.label_sets())
+        if not views:
+            raise ContactArtError(f"episode {eid} of {path} has no rendered views: run `contactart render {path}`")
+        meta = ds.asset_meta(a["asset_id"])
+        parts = {p["link"]: p for p in meta["parts"]}
+        links = list(a["link_names"])
+        L = len(links)
+        bc, be, nc = np.zeros((L, 3)), np.zeros((L, 3)), np.zeros((L, 3))
+        for i, name in enumerate(links):
+            if name in parts:
+                bc[i] = parts[name]["box"]["center"]
+                be[i] = parts[name]["box"]["extents"]
+                nc[i] = parts[name]["nocs"]["center"]
+        shape = np.asarray(ep["sim/hand_shape"], dtype=np.float32)
+        e = EpisodeIndex(eid, a["category"], a["asset_id"], int(a["n_frames"]), views, L, len(a["joint_names"]),
+                         bc, be, nc, shape)
+        k = len(episodes)
+        for v in views:
+            va = ep.view_attrs(v)
+            e.intrinsics[v] = np.asarray(va["intrinsics"], dtype=np.float64)
+            e.extrinsics[v] = np.asarray(va["extrinsics"], dtype=np.float64)
+            e.image_keys[v] = sorted(n for n, _ in ep.group[f"views/{v}"].arrays())
+            name = set_name_of(v)
+            if need_labels and name not in present:
+                raise _missing_labels(path, eid, name)
+            sets[(k, v)] = name
+        episodes.append(e)
+    return StoreIndex(str(path), ds.snapshot_id, ds.ref, int(ds.attrs.get("split_seed", 0)), ds.categories,
+                      episodes, sets)
+
+
+def _missing_labels(path: str, eid: str, name: str) -> ContactArtError:
+    # pc_v<view>_<depth>_n<points>_t<thr>mm
+    _, _, depth, points, thr = name.split("_", 4)
+    return ContactArtError(
+        f"episode {eid} of {path} has no point-cloud label set {name}: run `contactart label-contacts {path} "
+        f"--points {points[1:]} --depth {depth} --threshold {float(thr[1:-2]) / 1000:g}`"
+    )
+
+
+def _child_main() -> None:
+    """Entry of the index subprocess: pickled args on stdin, a pickled StoreIndex or ContactArtError on stdout."""
+    import pickle
+    import sys
+
+    args = pickle.loads(sys.stdin.buffer.read())
+    try:
+        out: Any = build_index(*args)
+    except ContactArtError as exc:  # errors travel back as values: one line for the user
+        out = ContactArtError(str(exc))
+    sys.stdout.buffer.write(pickle.dumps(out))
+
+
+def build_index_safely(path: str, version: str | None, set_name_of: Any, need_labels: bool = True) -> StoreIndex:
+    """`build_index` in a fresh Python subprocess unless this process already runs icechunk, so that forked
+    workers stay safe. A plain subprocess, not multiprocessing's spawn, so scripts need no __main__ guard."""
+    import pickle
+    import subprocess
+    import sys
+
+    args = (str(path), version, set_name_of, need_labels)
+    if icechunk_runtime_live() or os.environ.get("CONTACTART_INDEX_INPROCESS") == "1":
+        return build_index(*args)
+    proc = subprocess.run([sys.executable, "-c", "from contactart_data.loaders.index import _child_main; _child_main()"],
+                          input=pickle.dumps(args), capture_output=True, check=False)
+    if proc.returncode != 0:
+        tail = proc.stderr.decode(errors="replace").strip().splitlines()
+        raise ContactArtError(f"reading the index of {path} failed: {tail[-1] if tail else proc.returncode}")
+    out = pickle.loads(proc.stdout)
+    if isinstance(out, ContactArtError):
+        raise out
+    return out

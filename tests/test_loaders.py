@@ -1,0 +1,331 @@
+"""Torch loaders against a real small store (record -> render -> label): shapes, round trips, splits, versions,
+determinism across worker counts and start methods, transforms and errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from contactart_data import ContactArtError, FrameDataset, PointCloudDataset, SequenceDataset
+from contactart_data.conventions.nocs import box_corners, points_to_nocs
+from contactart_data.label import label_contacts
+from contactart_data.loaders import Compose, Dropout, Jitter, RotateUp, collate
+from contactart_data.loaders.index import set_name, split_of
+from contactart_data.record.stage import record_dataset
+from contactart_data.render.stage import RenderOptions, render_dataset
+from contactart_data.store import Dataset
+
+POINTS = 512
+SPLIT = (0.5, 0.0, 0.5)  # a 5-instance store: halves give non-empty train and test splits
+REPO = Path(__file__).resolve().parents[1]
+OPTS = RenderOptions(views=1, width=160, height=120, stereo_width=424)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory, renderer):
+    """laptop x 2 + drawer x 2 instances tagged v1, then one more laptop instance appended (about 1 minute)."""
+    path = tmp_path_factory.mktemp("loaders") / "ds"
+    for category in ("laptop", "drawer"):
+        record_dataset(path, category, instances=[0, 1], episodes_per_instance=1, fps=5.0, progress=False)
+    render_dataset(path, OPTS, progress=False)
+    label_contacts(path, points=POINTS, depth="both", progress=False)
+    Dataset.open(path).tag("v1")
+    record_dataset(path, "laptop", instances=[2], episodes_per_instance=1, fps=5.0, progress=False)
+    render_dataset(path, OPTS, progress=False)
+    label_contacts(path, points=POINTS, depth="both", progress=False)
+    return path
+
+
+def _pc(store, **kw):
+    kw.setdefault("points", POINTS)
+    kw.setdefault("split", "all")
+    return PointCloudDataset(store, **kw)
+
+
+# Documented keys (docs/loaders.md): shape with P, J, N symbolic, and dtype.
+PC_KEYS = {
+    "points": (("N", 3), torch.float32), "seg": (("N",), torch.int64), "nocs": (("N", 3), torch.float32),
+    "contact": (("N",), torch.bool), "contact_dist": (("N",), torch.float32), "pixel": (("N",), torch.int64),
+    "n_valid": ((), torch.int64),
+    "part_rot": (("P", 3, 3), torch.float32), "part_rot6d": (("P", 6), torch.float32),
+    "part_trans": (("P", 3), torch.float32), "part_scale": (("P",), torch.float32),
+    "part_extents": (("P", 3), torch.float32), "box_center": (("P", 3), torch.float32),
+    "nocs_center": (("P", 3), torch.float32), "boxes": (("P", 8, 3), torch.float32),
+    "part_valid": (("P",), torch.bool), "qpos": (("J",), torch.float32), "joint_valid": (("J",), torch.bool),
+    "hand_pose": ((48,), torch.float32), "hand_shape": ((10,), torch.float32), "hand_trans": ((3,), torch.float32),
+    "hand_joints": ((21, 3), torch.float32), "intrinsics": ((3, 3), torch.float32),
+    "extrinsics": ((4, 4), torch.float32), "up": ((3,), torch.float32), "category": ((), torch.int64),
+    "frame": ((), torch.int64), "view": ((), torch.int64), "index": ((), torch.int64),
+}
+STR_KEYS = ("category_name", "instance_id", "episode_id")
+
+
+def _check_shapes(s, P, J, N=POINTS, prefix=()):
+    assert set(s) == set(PC_KEYS) | set(STR_KEYS), sorted(set(s) ^ (set(PC_KEYS) | set(STR_KEYS)))
+    dims = {"N": N, "P": P, "J": J}
+    for key, (shape, dtype) in PC_KEYS.items():
+        want = (*prefix, *(dims.get(d, d) for d in shape))
+        assert tuple(s[key].shape) == want, (key, tuple(s[key].shape), want)
+        assert s[key].dtype == dtype, (key, s[key].dtype)
+
+
+def test_set_name_matches_label_stage():
+    from contactart_data.label.stage import pointcloud_set_name
+
+    assert set_name("stereo", 1024, 0.005, "3") == pointcloud_set_name("3", "stereo", 1024, 0.005)
+
+
+def test_import_is_cheap():
+    code = "import sys, contactart_data; assert not {'torch', 'icechunk', 'sapien'} & set(sys.modules), sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_shapes_dtypes_and_padding(store):
+    ds = _pc(store)
+    assert set(ds.max_parts) == {"drawer", "laptop"}
+    by_cat = {}
+    for i in range(len(ds)):
+        by_cat.setdefault(ds.index.episodes[ds.samples[i][0]].category, i)
+    for cat, i in by_cat.items():
+        s = ds[i]
+        _check_shapes(s, ds.max_parts[cat], ds.max_joints[cat])
+        assert s["category_name"] == cat and ds.categories[int(s["category"])] == cat
+        assert s["episode_id"].startswith(s["instance_id"])
+        assert s["part_valid"].any()
+    # A mixed batch pads P and J to the batch maximum, with part_valid / joint_valid False in the padding.
+    batch = collate([ds[i] for i in by_cat.values()])
+    P, J = max(ds.max_parts.values()), max(ds.max_joints.values())
+    _check_shapes(batch, P, J, prefix=(len(by_cat),))
+    small = min(by_cat, key=lambda c: ds.max_parts[c])
+    row = list(by_cat).index(small)
+    if ds.max_parts[small] < P:
+        assert not batch["part_valid"][row, ds.max_parts[small]:].any()
+        assert (batch["part_rot"][row, ds.max_parts[small]:] == 0).all()
+
+
+def test_boxes_round_trip(store):
+    ds = _pc(store)
+    checked = 0
+    for i in range(0, len(ds), 3):
+        s = ds[i]
+        valid = s["part_valid"]
+        canon = box_corners(s["box_center"].double(), s["part_extents"].double())  # [P, 8, 3]
+        boxes = canon @ s["part_rot"].double().transpose(-1, -2) + s["part_trans"].double()[:, None]
+        assert torch.allclose(boxes[valid], s["boxes"][valid].double(), atol=1e-5)
+        assert torch.allclose(s["part_rot6d"], torch.cat([s["part_rot"][..., 0], s["part_rot"][..., 1]], -1))
+        checked += int(valid.sum())
+    assert checked > 20
+
+
+def _nocs_errors(s):
+    """|NOCS recomputed from the points and GT - stored NOCS| x scale, in metres, over object points."""
+    errs = []
+    for k in np.flatnonzero(s["part_valid"].numpy()):
+        mask = (s["seg"] == 2 + int(k)).numpy()
+        if not mask.any():
+            continue
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = s["part_rot"][k].double().numpy(), s["part_trans"][k].double().numpy()
+        scale = float(s["part_scale"][k])
+        got = points_to_nocs(s["points"].numpy()[mask].astype(np.float64), s["nocs_center"][k].double().numpy(),
+                             np.float64(scale), pose=pose)
+        errs.append(np.linalg.norm(got - s["nocs"].numpy()[mask], axis=1) * scale)
+    return np.concatenate(errs) if errs else np.zeros(0)
+
+
+def test_nocs_round_trip_clean_and_stereo(store):
+    clean = _pc(store, depth="clean")
+    errs = np.concatenate([_nocs_errors(clean[i]) for i in range(0, len(clean), 4)])
+    assert len(errs) > 1000 and errs.max() < 1e-3, errs.max()  # clean depth: 1 mm
+    stereo = _pc(store, depth="stereo")
+    serrs = np.concatenate([_nocs_errors(stereo[i]) for i in range(0, len(stereo), 4)])
+    # Stereo points carry the sensor's depth error along the ray; labels stay those of the clean geometry.
+    assert np.median(serrs) < 0.01, np.median(serrs)
+
+
+def test_splits_disjoint_and_stable_after_append(store):
+    sets = {sp: set(_pc(store, split=sp, version="v1", split_fractions=SPLIT).instances) for sp in ("train", "test")}
+    everything = set(_pc(store, version="v1").instances)
+    assert sets["train"] and sets["test"] and not sets["train"] & sets["test"]
+    assert sets["train"] | sets["test"] == everything
+    latest = {sp: set(_pc(store, split=sp, split_fractions=SPLIT).instances) for sp in ("train", "test")}
+    assert len(set(_pc(store).instances)) == len(everything) + 1
+    for sp in sets:
+        assert sets[sp] <= latest[sp]  # appending an instance moves no old one
+    seed = Dataset.open(store).attrs["split_seed"]
+    assert all(split_of(seed, a, SPLIT) == "test" for a in latest["test"])
+    # Every loader agrees: frames and sequences split the same way.
+    assert set(FrameDataset(store, split="test", points=POINTS, split_fractions=SPLIT).instances) == latest["test"]
+
+
+def test_split_file_overrides(store, tmp_path):
+    ids = sorted(_pc(store).instances)
+    split_file = tmp_path / "split.json"
+    split_file.write_text(json.dumps({"train": ids[:1], "test": ids[1:]}))
+    assert _pc(store, split="train", split_file=split_file).instances == ids[:1]
+    assert _pc(store, split="test", split_file=split_file).instances == ids[1:]
+    assert _pc(store, split="test", split_file=split_file).split_of[ids[0]] == "train"
+    split_file.write_text(json.dumps({"train": ids[:2], "test": ids[1:]}))
+    with pytest.raises(ContactArtError, match="both"):
+        _pc(store, split="train", split_file=split_file)
+
+
+def test_version_reads_exactly_the_tag(store):
+    old, new = _pc(store, version="v1"), _pc(store)
+    assert old.snapshot_id == Dataset.open(store, at="v1").snapshot_id != new.snapshot_id
+    assert len(old) == sum(Dataset.open(store, at="v1").episode(e).attrs["n_frames"]
+                           for e in Dataset.open(store, at="v1").episode_ids())
+    assert len(new) > len(old)
+    key = {(e.episode_id, v, t): (k, v, t) for k, e in enumerate(new.index.episodes) for v in e.views
+           for t in range(e.n_frames)}
+    pos = {tuple(r): i for i, r in enumerate(new.samples.tolist())}
+    for i in range(0, len(old), 7):
+        a = old[i]
+        j = pos[(key[(a["episode_id"], str(int(a["view"])), int(a["frame"]))][0], int(a["view"]), int(a["frame"]))]
+        b = new[j]
+        for k, v in a.items():
+            if k != "index":
+                assert (torch.equal(v, b[k]) if isinstance(v, torch.Tensor) else v == b[k]), k
+
+
+def _augmented(store, **kw):
+    return _pc(store, transform=Compose([RotateUp(), Jitter(), Dropout()]), seed=3, **kw)
+
+
+def _drain(loader):
+    return [b for b in loader]
+
+
+def _same(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert x.keys() == y.keys()
+        for k in x:
+            assert torch.equal(x[k], y[k]) if isinstance(x[k], torch.Tensor) else x[k] == y[k], k
+
+
+def test_determinism_across_workers_and_start_methods(store, tmp_path):
+    ds = _augmented(store)
+    kw = {"batch_size": 8, "shuffle": True}
+
+    def run(**more):
+        return _drain(ds.dataloader(generator=torch.Generator().manual_seed(0), **kw, **more))
+
+    ref = run(num_workers=0)
+    assert ds.dataloader(num_workers=2).multiprocessing_context.get_start_method() == "forkserver"  # this process ran icechunk
+    _same(ref, run(num_workers=1, multiprocessing_context="spawn"))
+    _same(ref, run(num_workers=2))  # the dataset's default: forkserver here
+    # fork: from a process that has not used icechunk (the dataset reads its index in a spawn subprocess).
+    out = tmp_path / "fork.pt"
+    code = textwrap.dedent(f"""
+        import torch
+        from contactart_data.loaders import Compose, Dropout, Jitter, PointCloudDataset, RotateUp
+        ds = PointCloudDataset({str(store)!r}, split="all", points={POINTS}, seed=3,
+                               transform=Compose([RotateUp(), Jitter(), Dropout()]))
+        loader = ds.dataloader(num_workers=2, batch_size=8, shuffle=True, generator=torch.Generator().manual_seed(0))
+        assert loader.multiprocessing_context.get_start_method() == "fork"
+        torch.save([b for b in loader], {str(out)!r})
+    """)
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120, cwd=REPO)
+    _same(ref, torch.load(out, weights_only=False))
+
+
+def test_fork_after_icechunk_fails_clearly_instead_of_hanging(store, monkeypatch):
+    import contactart_data.loaders.datasets as datasets
+
+    monkeypatch.setattr(datasets, "OPEN_TIMEOUT_S", 3.0)
+    ds = _pc(store)
+    ds[0]  # this process now runs icechunk
+    ds._cache.clear()  # decoded sets (plain numpy) are inherited by a fork: drop them so the worker opens the store
+    loader = torch.utils.data.DataLoader(ds, num_workers=1, multiprocessing_context="fork", timeout=60)
+    with pytest.raises(Exception, match="forked DataLoader worker"):
+        next(iter(loader))
+
+
+def test_transforms_seeded_and_consistent(store):
+    plain, rot = _pc(store, depth="clean"), _pc(store, depth="clean", transform=RotateUp(), seed=1)
+    i = len(plain) // 2
+    a, b = plain[i], rot[i]
+    assert not torch.allclose(a["points"], b["points"])
+    _same([b], [rot[i]])  # seeded by (seed, epoch, index)
+    # Points and GT move together: the NOCS round trip and the box round trip still hold.
+    assert _nocs_errors(b).max() < 1e-3
+    valid = b["part_valid"]
+    canon = box_corners(b["box_center"].double(), b["part_extents"].double())
+    boxes = canon @ b["part_rot"].double().transpose(-1, -2) + b["part_trans"].double()[:, None]
+    assert torch.allclose(boxes[valid], b["boxes"][valid].double(), atol=1e-5)
+    # The hand: MANO on the rotated parameters lands where the rotated keypoints are.
+    from contactart_data.hand import HandLayer
+
+    layer = HandLayer(dtype=torch.float64)
+    def err(s):
+        out = layer(s["hand_pose"][None].double(), s["hand_shape"][None].double(), s["hand_trans"][None].double())
+        return float((out.keypoints[0] - s["hand_joints"].double()).norm(dim=-1).max())
+    assert abs(err(a) - err(b)) < 1e-4 and err(a) < 0.02, (err(a), err(b))
+    # Jitter and dropout keep shapes; dropout repeats kept points with their labels.
+    d = _pc(store, transform=Compose([Jitter(), Dropout(0.5)]), seed=2)[i]
+    _check_shapes(d, *_shape_pj(plain, i))
+
+
+def _shape_pj(ds, i):
+    cat = ds.index.episodes[ds.samples[i][0]].category
+    return ds.max_parts[cat], ds.max_joints[cat]
+
+
+def test_frame_and_sequence_datasets(store):
+    fr = FrameDataset(store, split="all", points=POINTS)
+    s = fr[0]
+    h, w = OPTS.height, OPTS.width
+    assert s["rgb"].shape == (h, w, 3) and s["rgb"].dtype == torch.uint8
+    assert s["depth"].shape == (h, w) and s["depth"].dtype == torch.float32
+    assert s["stereo_depth"].shape == (h, w) and s["segmentation"].dtype == torch.int64
+    assert s["part_rot"].shape[0] == fr.max_parts[s["category_name"]] and "points" not in s
+    seq = SequenceDataset(store, split="all", points=POINTS, window=(-2, 0, 2))
+    assert len(seq) == len(fr)
+    first = seq[0]  # frame 0: the -2 step is clamped and masked
+    assert first["window_valid"].tolist() == [False, True, True]
+    assert first["window_frames"].tolist() == [0, 0, 2]
+    assert first["points"].shape == (3, POINTS, 3)
+    one = _pc(store)
+    assert torch.equal(first["points"][2], one[2]["points"]) and torch.equal(first["points"][0], one[0]["points"])
+    batch = collate([seq[0], seq[len(seq) - 1]])
+    assert batch["part_valid"].shape[:2] == (2, 3)
+    imgs = SequenceDataset(store, split="all", points=POINTS, window=(0, 1), keys=("rgb", "qpos"))
+    assert set(imgs[0]) >= {"rgb", "qpos", "window_valid"} and imgs[0]["rgb"].shape == (2, h, w, 3)
+
+
+def test_errors(store):
+    with pytest.raises(ContactArtError, match=r"contactart label-contacts .* --points 1024 --depth stereo"):
+        PointCloudDataset(store)
+    with pytest.raises(ContactArtError, match="unknown category 'chair'"):
+        _pc(store, categories=["chair"])
+    with pytest.raises(ContactArtError, match="no episodes of category 'safe'"):
+        _pc(store, categories=["safe"])
+    with pytest.raises(ContactArtError, match="unknown version 'v9'"):
+        _pc(store, version="v9")
+    with pytest.raises(ContactArtError, match="unknown split"):
+        _pc(store, split="dev")
+
+
+def test_errors_from_the_index_subprocess(store):
+    # A clean process reads the index in a subprocess; its errors still arrive as one-line ContactArtErrors.
+    code = textwrap.dedent(f"""
+        from contactart_data import ContactArtError, PointCloudDataset
+        from contactart_data.loaders.index import icechunk_runtime_live
+        for kw in ({{}}, {{"points": {POINTS}, "version": "nope"}}):
+            try:
+                PointCloudDataset({str(store)!r}, **kw)
+            except ContactArtError as exc:
+                print(exc)
+        assert not icechunk_runtime_live()
+    """)
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, timeout=120).stdout
+    lines = out.strip().splitlines()
+    assert len(lines) == 2 and "contactart label-contacts" in lines[0] and "unknown version 'nope'" in lines[1], out
