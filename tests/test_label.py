@@ -109,7 +109,7 @@ def test_bad_label_input(recorded, tmp_path):
         label_contacts(recorded, threshold=0.0)
     with pytest.raises(ContactArtError, match="--surface-samples must be 'auto' or a count"):
         label_contacts(recorded, surface_samples="many")
-    with pytest.raises(ContactArtError, match="matches none"):
+    with pytest.raises(ContactArtError, match="'nope-\\*' matches no episode"):
         label_contacts(recorded, episodes="nope-*")
     empty = tmp_path / "empty"
     Dataset.create(empty)

@@ -17,7 +17,8 @@ from contactart_data.label.stage import label_contacts
 @click.option("--points", default=1024, show_default=True, help="Points per labelled partial point cloud.")
 @click.option("--depth", default="stereo", show_default=True, type=click.Choice(["stereo", "clean", "both"]),
               help="Which rendered depth the point clouds are back-projected from.")
-@click.option("--episodes", default=None, help="Episode ids or glob patterns, comma-separated (default: all).")
+@click.option("--episodes", default=None,
+              help="Episode ids, glob patterns or category:NAME, comma-separated (default: all).")
 def label_contacts_cmd(dataset: str, threshold: float, surface_samples: str, points: int, depth: str,
                        episodes: str | None) -> None:
     """Contact labels: object-level contact maps per episode, labelled partial point clouds per rendered view.

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import fnmatch
 import os
 import tempfile
 import time
@@ -41,17 +40,6 @@ def parse_samples(value: str | int) -> int | str:
     if count < 1:
         raise ContactArtError(f"--surface-samples must be 'auto' or a count >= 1, got {value!r}")
     return count
-
-
-def select_episodes(ids: list[str], selector: str | None) -> list[str]:
-    """Episode ids matching a comma-separated list of ids or glob patterns (all when None)."""
-    if not selector:
-        return ids
-    patterns = [p.strip() for p in selector.split(",") if p.strip()]
-    chosen = [e for e in ids if any(fnmatch.fnmatchcase(e, p) for p in patterns)]
-    if not chosen:
-        raise ContactArtError(f"--episodes {selector!r} matches none of the {len(ids)} episodes")
-    return chosen
 
 
 @dataclass
@@ -199,7 +187,7 @@ def label_contacts(
     ds = Dataset.open(path)
     name = labelset_name(threshold, surface_samples)
     summary = LabelSummary(name)
-    ids = select_episodes(ds.episode_ids(), episodes)
+    ids = ds.select_episodes(episodes)
     if not ids:
         raise ContactArtError(f"{path} has no episodes: run `contactart record {path} --category ...` first")
     model = load_hand_model()

@@ -7,7 +7,6 @@ views keeps the earlier ones bit-identical.
 
 from __future__ import annotations
 
-import fnmatch
 import multiprocessing
 import tempfile
 import time
@@ -90,23 +89,8 @@ class RenderSummary:
 
 
 def select_episodes(ds, selector: str | None) -> list[str]:
-    """Episode ids matching a selector: comma-separated ids or globs, or `category:NAME`; None or 'all' = every one."""
-    ids = ds.episode_ids()
-    if selector is None or selector.strip() in ("", "all", "*"):
-        return ids
-    chosen: list[str] = []
-    for term in (t.strip() for t in selector.split(",")):
-        if not term:
-            continue
-        if term.startswith("category:"):
-            cat = term.split(":", 1)[1]
-            hits = [e for e in ids if ds.episode(e).attrs.get("category") == cat]
-        else:
-            hits = [e for e in ids if fnmatch.fnmatchcase(e, term)]
-        if not hits:
-            raise ContactArtError(f"--episodes {term!r} matches no episode of {ds.path}")
-        chosen.extend(h for h in hits if h not in chosen)
-    return sorted(chosen)
+    """Episode ids matching a selector (see `Dataset.select_episodes`)."""
+    return ds.select_episodes(selector)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import fnmatch
 import hashlib
 import io
 import json
@@ -299,6 +300,26 @@ class Dataset:
     def episode_ids(self) -> list[str]:
         """All episode ids at this version, sorted."""
         return sorted(self.root["episodes"].group_keys())
+
+    def select_episodes(self, selector: str | None) -> list[str]:
+        """Episode ids matching a selector: comma-separated ids or globs, or `category:NAME`; None, '' or 'all'
+        selects every episode. The one selector syntax of every stage's --episodes."""
+        ids = self.episode_ids()
+        if selector is None or selector.strip() in ("", "all", "*"):
+            return ids
+        chosen: list[str] = []
+        for term in (t.strip() for t in selector.split(",")):
+            if not term:
+                continue
+            if term.startswith("category:"):
+                category = term.split(":", 1)[1]
+                hits = [e for e in ids if self.episode(e).attrs.get("category") == category]
+            else:
+                hits = [e for e in ids if fnmatch.fnmatchcase(e, term)]
+            if not hits:
+                raise StoreError(f"--episodes {term!r} matches no episode of {self.path}")
+            chosen.extend(h for h in hits if h not in chosen)
+        return sorted(chosen)
 
     def has_episode(self, episode_id: str) -> bool:
         """Whether the episode exists at this version."""
