@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from contactart_data.hand.fit import FitResult, fit_to_keypoints
-from contactart_data.hand.layer import HandLayer, HandOutput
+from contactart_data.hand.layer import HandLayer, HandOutput, posed_vertices
 from contactart_data.hand.limits import JOINT_LIMITS, joint_limits, sample_pose_in_limits
 from contactart_data.hand.model import (
     MANO_DIR_ENV,
@@ -40,6 +40,7 @@ __all__ = [
     "load_hand_model",
     "load_mano",
     "load_mano_pkl",
+    "posed_vertices",
     "sample_pose_in_limits",
     "standin_hand_model",
 ]

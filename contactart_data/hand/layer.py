@@ -181,3 +181,23 @@ def _rigid(rot: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     bottom = torch.zeros(*rot.shape[:-2], 1, 4, dtype=rot.dtype, device=rot.device)
     bottom[..., 0, 3] = 1.0
     return torch.cat([top, bottom], dim=-2)
+
+
+# id(model) -> (model, layer); holding the model keeps its id from being reused by another object.
+_POSED_LAYERS: dict[int, tuple[HandModel, HandLayer]] = {}
+
+
+def posed_vertices(model: HandModel, pose: np.ndarray, shape: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """Hand mesh vertices [T, V, 3] (float64, metres) of MANO parameters pose [T,48], shape [10], trans [T,3].
+
+    The one helper every stage uses to pose the recorded hand (render, labels, viewer)."""
+    cached = _POSED_LAYERS.get(id(model))
+    if cached is None or cached[0] is not model:
+        cached = _POSED_LAYERS[id(model)] = (model, HandLayer(model, dtype=torch.float64))
+    layer = cached[1]
+    pose = np.asarray(pose, dtype=np.float64).reshape(-1, 48)
+    shape = np.broadcast_to(np.asarray(shape, dtype=np.float64).reshape(-1, 10), (len(pose), 10)).copy()
+    with torch.no_grad():
+        out = layer(torch.as_tensor(pose), torch.as_tensor(shape),
+                    torch.as_tensor(np.asarray(trans, dtype=np.float64).reshape(-1, 3)))
+    return out.vertices.numpy()

@@ -280,24 +280,20 @@ class SimHand:
             [self.link_by_joint[j].entity_pose.to_transformation_matrix() for j in range(NUM_JOINTS)]
         )
 
-    def layer_transforms(self, pose: np.ndarray, trans: np.ndarray) -> np.ndarray:
-        """HandLayer's joint transforms [16, 4, 4] for (pose, trans) at this hand's shape."""
+    def _layer(self, pose: np.ndarray, trans: np.ndarray):
+        """HandLayer output (no vertices) for one (pose, trans) at this hand's shape."""
         with torch.no_grad():
-            out = self.layer(
+            return self.layer(
                 torch.tensor(np.asarray(pose, dtype=np.float64)[None]),
                 torch.tensor(self.shape[None]),
                 torch.tensor(np.asarray(trans, dtype=np.float64)[None]),
                 return_vertices=False,
             )
-        return out.transforms[0].numpy()
+
+    def layer_transforms(self, pose: np.ndarray, trans: np.ndarray) -> np.ndarray:
+        """HandLayer's joint transforms [16, 4, 4] for (pose, trans) at this hand's shape."""
+        return self._layer(pose, trans).transforms[0].numpy()
 
     def keypoints(self, pose: np.ndarray, trans: np.ndarray) -> np.ndarray:
         """HandLayer keypoints [21, 3] for (pose, trans) at this hand's shape."""
-        with torch.no_grad():
-            out = self.layer(
-                torch.tensor(np.asarray(pose, dtype=np.float64)[None]),
-                torch.tensor(self.shape[None]),
-                torch.tensor(np.asarray(trans, dtype=np.float64)[None]),
-                return_vertices=False,
-            )
-        return out.keypoints[0].numpy()
+        return self._layer(pose, trans).keypoints[0].numpy()

@@ -5,12 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from contactart_data.assets import read_urdf
 from contactart_data.assets.mesh import link_mesh
 from contactart_data.conventions.frames import pose_from_pq
-from contactart_data.hand import HandLayer, HandModel
+from contactart_data.hand import HandModel
+from contactart_data.hand.layer import posed_vertices
 from contactart_data.label.distance import point_mesh_distance
 
 # Distances are exact up to this far from the hand; beyond it they are lower bounds (distance to the hand's box).
@@ -72,15 +72,8 @@ def posed_samples(link_pose: np.ndarray, points: np.ndarray, links: np.ndarray) 
 
 
 def hand_vertices(model: HandModel, pose: np.ndarray, shape: np.ndarray, trans: np.ndarray) -> np.ndarray:
-    """Hand mesh vertices [T,V,3] (world) of recorded MANO parameters."""
-    layer = HandLayer(model, dtype=torch.float64)
-    with torch.no_grad():
-        out = layer(
-            torch.as_tensor(np.asarray(pose, dtype=np.float64)),
-            torch.as_tensor(np.broadcast_to(np.asarray(shape, dtype=np.float64), (len(pose), 10)).copy()),
-            torch.as_tensor(np.asarray(trans, dtype=np.float64)),
-        )
-    return out.vertices.numpy()
+    """Hand mesh vertices [T,V,3] (world) of recorded MANO parameters (`contactart_data.hand.posed_vertices`)."""
+    return posed_vertices(model, pose, shape, trans)
 
 
 def contact_distances(samples_world: np.ndarray, verts: np.ndarray, faces: np.ndarray) -> np.ndarray:

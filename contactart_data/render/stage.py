@@ -99,8 +99,7 @@ def select_episodes(ds, selector: str | None) -> list[str]:
 
 def hand_vertices(ds, episode) -> tuple[np.ndarray | None, np.ndarray | None, dict[str, Any] | None]:
     """Per-frame hand vertices [T, V, 3], faces and the model identity, from the episode's hand parameters."""
-    import torch
-
+    from contactart_data.hand.layer import posed_vertices
     from contactart_data.hand.model import hand_model_identity, load_hand_model
 
     try:
@@ -117,27 +116,16 @@ def hand_vertices(ds, episode) -> tuple[np.ndarray | None, np.ndarray | None, di
             f"{ds.path} was recorded with hand model {wanted['name']} ({wanted['sha256'][:12]}), "
             f"but the available one hashes to {identity['sha256'][:12]}"
         )
-    layer = _hand_layer(model, identity["sha256"])
-    n = pose.shape[0]
-    with torch.no_grad():
-        out = layer(
-            torch.as_tensor(pose, dtype=torch.float32),
-            torch.as_tensor(np.broadcast_to(shape, (n, shape.shape[-1])).copy(), dtype=torch.float32),
-            torch.as_tensor(trans, dtype=torch.float32),
-        )
-    return out.vertices.numpy(), np.asarray(model.f, dtype=np.uint32), identity
+    verts = posed_vertices(_cached_model(model, identity["sha256"]), pose, shape, trans)
+    return verts, np.asarray(model.f, dtype=np.uint32), identity
 
 
-_LAYERS: dict[str, Any] = {}
+_MODELS: dict[str, Any] = {}
 
 
-def _hand_layer(model, sha256: str):
-    """One hand layer per model content and process (MANO loads give a new object every time)."""
-    from contactart_data.hand.layer import HandLayer
-
-    if sha256 not in _LAYERS:
-        _LAYERS[sha256] = HandLayer(model)
-    return _LAYERS[sha256]
+def _cached_model(model, sha256: str):
+    # One model object per identity, so posed_vertices keeps one layer for it across episodes.
+    return _MODELS.setdefault(sha256, model)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -88,14 +88,14 @@ def log_episode(
         sample_links = labels["sample_links"][...]
         distance = labels["distance"]
         threshold = float(labels.attrs["threshold"])
-    from contactart_data.hand import load_hand_model
-    from contactart_data.label.contact import hand_vertices, posed_samples
+    from contactart_data.hand import load_hand_model, posed_vertices
+    from contactart_data.label import posed_samples
 
     model = load_hand_model()
     faces = np.asarray(model.f, dtype=np.uint32)
     frames = list(range(0, int(ep.attrs["n_frames"]), every))
     link_pose = ep["sim/link_pose"]
-    verts = hand_vertices(model, ep["sim/hand_pose"][frames], ep["sim/hand_shape"], ep["sim/hand_trans"][frames])
+    verts = posed_vertices(model, ep["sim/hand_pose"][frames], ep["sim/hand_shape"], ep["sim/hand_trans"][frames])
     offsets = ep["sim/contact_offsets"]
     c_pos, c_nrm = ep["sim/contact_position"], ep["sim/contact_normal"]
     cams = _log_cameras(ep, views, rec)
