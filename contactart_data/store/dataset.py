@@ -30,6 +30,7 @@ from contactart_data.errors import SchemaError, StoreError
 from contactart_data.store.schema import (
     SCHEMA_VERSION,
     ArraySpec,
+    GroupSpec,
     check_attrs,
     group_specs,
     prepare_array,
@@ -498,18 +499,30 @@ class WriteBatch:
             return False
         attrs = {**attrs, "episode_id": episode_id}
         where = f"episodes/{episode_id}"
-        check_attrs(attrs, "episode_attrs.schema.json", where)
+        spec = group_specs()["episode"]
+        check_attrs(attrs, spec.attrs_schema, where)
         if attrs["category"] not in self.dataset.categories:
             raise StoreError(
                 f"{where}: category {attrs['category']!r} is not one of this dataset's {self.dataset.categories}"
             )
-        spec = group_specs()["episode"]
-        prepared = _prepare_group(spec.arrays, arrays, where, {"T": int(attrs["n_frames"])})
-        group = self.root.create_group(where)
-        _write_arrays(group, prepared)
-        group.attrs.update(attrs)
+        self._write_group(where, spec, attrs, arrays, {"T": int(attrs["n_frames"])})
         self.added.append(episode_id)
         return True
+
+    def _episode_group(self, episode_id: str, adding: str) -> zarr.Group:
+        if not self.has_episode(episode_id):
+            raise StoreError(f"no episode {episode_id!r} to add {adding} to")
+        return self.root[f"episodes/{episode_id}"]
+
+    def _write_group(
+        self, where: str, spec: GroupSpec, attrs: dict[str, Any], arrays: dict[str, Any], dims: dict[str, int],
+        per_frame: bool = False,
+    ) -> None:
+        # Every array is checked before the group is created, so a bad array leaves nothing behind.
+        prepared = _prepare_group(spec.arrays, arrays, where, dims)
+        group = self.root.create_group(where)
+        _write_arrays(group, prepared, per_frame)
+        group.attrs.update(attrs)
 
     def add_asset(self, asset_id: str, folder: str | os.PathLike, meta: dict[str, Any]) -> bool:
         """Store an asset folder (URDF, meshes, metadata) with the dataset; False when already stored."""
@@ -527,40 +540,31 @@ class WriteBatch:
     def add_view(self, episode_id: str, view: str, attrs: dict[str, Any], arrays: dict[str, Any]) -> bool:
         """Add one rendered view to an episode; returns False when the view already exists."""
         _check_name("view", view)
-        where = f"episodes/{episode_id}"
-        if not self.has_episode(episode_id):
-            raise StoreError(f"no episode {episode_id!r} to add view {view} to")
-        group = self.root[where]
+        group = self._episode_group(episode_id, f"view {view}")
         if "views" in group and view in group["views"]:
             return False
-        check_attrs(attrs, "view_attrs.schema.json", f"{where}/views/{view}")
+        spec = group_specs()["view"]
+        where = f"episodes/{episode_id}/views/{view}"
+        check_attrs(attrs, spec.attrs_schema, where)
         dims = {"T": int(group.attrs["n_frames"]), "Hpx": int(attrs["height"]), "Wpx": int(attrs["width"])}
-        prepared = _prepare_group(group_specs()["view"].arrays, arrays, f"{where}/views/{view}", dims)
-        view_group = self.root.create_group(f"{where}/views/{view}")
-        _write_arrays(view_group, prepared)
-        view_group.attrs.update(attrs)
+        self._write_group(where, spec, attrs, arrays, dims)
         return True
 
     def add_labels(self, episode_id: str, labelset: str, attrs: dict[str, Any], arrays: dict[str, Any]) -> bool:
         """Add one label set (group kind given by attrs['kind']) to an episode; False when it already exists."""
         _check_name("label set", labelset)
-        where = f"episodes/{episode_id}"
-        if not self.has_episode(episode_id):
-            raise StoreError(f"no episode {episode_id!r} to add labels {labelset} to")
-        group = self.root[where]
+        group = self._episode_group(episode_id, f"labels {labelset}")
         if "labels" in group and labelset in group["labels"]:
             return False
         specs = group_specs()
         kind = attrs.get("kind")
+        where = f"episodes/{episode_id}/labels/{labelset}"
         if kind not in specs or not specs[kind].path.endswith("/labels/{labelset}"):
-            raise SchemaError(f"{where}/labels/{labelset}: unknown label kind {kind!r}")
-        lwhere = f"{where}/labels/{labelset}"
-        check_attrs(attrs, specs[kind].attrs_schema, lwhere)
-        prepared = _prepare_group(specs[kind].arrays, arrays, lwhere, {"T": int(group.attrs["n_frames"])})
-        label_group = self.root.create_group(lwhere)
+            raise SchemaError(f"{where}: unknown label kind {kind!r}")
+        check_attrs(attrs, specs[kind].attrs_schema, where)
         # Point clouds are read one (view, frame) sample at a time by the loaders: chunk them by frame.
-        _write_arrays(label_group, prepared, per_frame=kind == "pointcloud")
-        label_group.attrs.update(attrs)
+        self._write_group(where, specs[kind], attrs, arrays, {"T": int(group.attrs["n_frames"])},
+                          per_frame=kind == "pointcloud")
         return True
 
     def commit(self, message: str) -> str | None:
