@@ -1,6 +1,6 @@
 """Render-stage benchmark: full stage vs a bare SAPIEN loop, stereo seconds per frame, first-frame start-up.
 
-    .venv/bin/python benchmarks/render_bench.py [--width 640 --height 480 --frames 8 --views 2] [--cores 1]
+    .venv/bin/python benchmarks/render_bench.py [--frames 24 --views 4 --episodes 3 --repeats 5] [--cores 1]
 
 Prints one table. `--cores 1` pins the process to one CPU (and lavapipe and OpenCV to one thread) for the
 "one core" stereo figure; the default uses what the machine gives.
@@ -35,10 +35,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--frames", type=int, default=8)
     parser.add_argument("--views", type=int, default=2)
+    parser.add_argument("--episodes", type=int, default=3, help="episodes of the multi-episode stage run")
     parser.add_argument("--shader", default="minimal")
     parser.add_argument("--stereo-width", type=int, default=848)
     parser.add_argument("--stereo-repeats", type=int, default=5)
-    parser.add_argument("--repeats", type=int, default=3, help="runs of the bare loop and of the stage")
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved runs of the bare loop and the stage")
     parser.add_argument("--cores", type=int, default=None, help="pin to this many CPUs")
     args = parser.parse_args(argv)
     _pin(args.cores)
@@ -90,6 +91,9 @@ def main(argv: list[str] | None = None) -> None:
     tmp = Path(tempfile.mkdtemp(prefix="render-bench-"))
     try:
         write_asset_episode(tmp / "ds", tmp / "assets", category="drawer", seed=1, n_frames=args.frames)
+        write_asset_episode(
+            tmp / "ds_multi", tmp / "assets", category="drawer", seed=1, n_frames=args.frames, copies=args.episodes
+        )
         fv = args.frames * args.views
         size = f"{args.width}x{args.height}"
 
@@ -127,47 +131,60 @@ def main(argv: list[str] | None = None) -> None:
                         es.camera.get_picture(name)
             return fv / (time.perf_counter() - t)
 
+        h, w = args.height, args.width
+        out = (
+            np.empty((args.frames, h, w, 3), np.uint8),
+            np.empty((args.frames, h, w), np.float32),
+            np.empty((args.frames, h, w), np.int16),
+        )
+
         def scene_loop() -> float:
             t = time.perf_counter()
             for v in range(args.views):
                 es.set_camera(cams[v])
-                for f in range(args.frames):
-                    es.render_frame(f)
+                es.render_frames(*out)
             return fv / (time.perf_counter() - t)
 
-        def stage(stereo: str, run: int) -> float:
-            # The full stage on a fresh copy: scene set-up, hand, renders, conversions, writes and commit.
-            dest = tmp / f"ds_{stereo}_{run}"
-            shutil.copytree(tmp / "ds", dest)
+        def stage(source: str, stereo: str, run: int) -> float:
+            # The full stage on a fresh copy: scene set-up, hand, renders, conversions, writes and commits.
+            dest = tmp / f"{source}_{stereo}_{run}"
+            shutil.copytree(tmp / source, dest)
+            episodes = len(Dataset.open(dest).episode_ids())
             t = time.perf_counter()
             render_dataset(
                 dest,
                 RenderOptions(**{**opts.__dict__, "stereo": stereo, "stereo_width": args.stereo_width}),
                 progress=False,
             )
-            return fv / (time.perf_counter() - t)
+            return episodes * fv / (time.perf_counter() - t)
 
-        # Best of N, interleaved: the machine is shared, so the best run is the least disturbed one.
-        bare, scene_only, full = [], [], []
+        # Interleaved runs: every stage run sits between two bare runs, and its ratio is taken against their
+        # mean (the shared machine drifts between runs); the table gives the median over runs.
+        bare, scene_only, single, multi = [bare_loop()], [], [], []
         for run in range(args.repeats):
-            bare.append(bare_loop())
             scene_only.append(scene_loop())
-            full.append(stage("none", run))
-        full_stereo = stage("d415", 0)
-        bare_b, scene_b, full_b = max(bare), max(scene_only), max(full)
+            single.append(stage("ds", "none", run))
+            multi.append(stage("ds_multi", "none", run))
+            bare.append(bare_loop())
+        full_stereo = stage("ds", "d415", 0)
+
+        def ratios(xs: list[float]) -> str:
+            per_run = [x / ((bare[i] + bare[i + 1]) / 2) for i, x in enumerate(xs)]
+            return f"{np.median(per_run):.2f} (runs: {' '.join(f'{r:.2f}' for r in per_run)})"
+
         rows += [
-            (
-                f"bare SAPIEN loop, {size} {args.shader} (frame-views/s, best of {args.repeats})",
-                f"{bare_b:.2f}",
-            ),
-            ("scene render_frame, no writes (frame-views/s)", f"{scene_b:.2f}"),
-            ("full render stage, --stereo none, writes included (frame-views/s)", f"{full_b:.2f}"),
-            ("  ratio full / bare (best runs)", f"{full_b / bare_b:.2f}"),
-            ("  ratio full / bare (median runs)", f"{np.median(full) / np.median(bare):.2f}"),
-            (
-                f"full render stage, --stereo d415 at {args.stereo_width} (frame-views/s)",
-                f"{full_stereo:.2f}",
-            ),
+            (f"bare SAPIEN loop, {size} {args.shader} (frame-views/s, median of {len(bare)})",
+             f"{np.median(bare):.2f}"),
+            ("scene render_frames + conversions, no writes (frame-views/s)", f"{np.median(scene_only):.2f}"),
+            ("  ratio scene / bare", ratios(scene_only)),
+            ("full render stage, 1 episode, --stereo none, writes included (frame-views/s)",
+             f"{np.median(single):.2f}"),
+            ("  ratio full / bare", ratios(single)),
+            (f"full render stage, {args.episodes} episodes, --stereo none (frame-views/s)",
+             f"{np.median(multi):.2f}"),
+            ("  ratio full / bare", ratios(multi)),
+            (f"full render stage, 1 episode, --stereo d415 at {args.stereo_width} (frame-views/s)",
+             f"{full_stereo:.2f}"),
         ]
 
         # 4. Stereo seconds per frame on the box scene (warm: first repeat dropped).

@@ -133,15 +133,18 @@ def raw_chunk_rate(path: Path, ds: Dataset, episode: str, views: list[str], orde
     """Read and decode the same chunks with zarr's codecs but no zarr/icechunk machinery: the decode ceiling."""
     from numcodecs import Blosc
 
+    from contactart_data.store.dataset import BLOSC_LEVEL, blosc_shuffle
+
+    shuffles = {"noshuffle": Blosc.NOSHUFFLE, "shuffle": Blosc.SHUFFLE, "bitshuffle": Blosc.BITSHUFFLE}
     ep = ds.episode(episode)
     blobs = []
     for v, t in order:
         for k in ("rgb", "depth", "segmentation"):
             arr = ep.array(f"views/{v}/{k}")
             raw = arr[t]
-            shuffle = Blosc.BITSHUFFLE if raw.dtype.itemsize == 1 else Blosc.SHUFFLE
-            blobs.append((Blosc(cname="zstd", clevel=3, shuffle=shuffle).encode(raw), raw.dtype, raw.shape))
-    codec = Blosc(cname="zstd", clevel=3)  # decoding reads the shuffle mode from the blob header
+            codec = Blosc(cname="zstd", clevel=BLOSC_LEVEL, shuffle=shuffles[blosc_shuffle(raw.dtype)])
+            blobs.append((codec.encode(raw), raw.dtype, raw.shape))
+    codec = Blosc(cname="zstd", clevel=BLOSC_LEVEL)  # decoding reads the shuffle mode from the blob header
     t0 = time.perf_counter()
     for blob, dtype, shape in blobs:
         np.frombuffer(codec.decode(blob), dtype=dtype).reshape(shape)
@@ -153,7 +156,7 @@ def unsharded_variant(folder: Path, views: list[tuple[dict, dict]], n_frames: in
     import icechunk
     import zarr
 
-    from contactart_data.store.dataset import _compressor
+    from contactart_data.store.dataset import compressor
 
     path = folder / "unsharded"
     repo = icechunk.Repository.create(icechunk.local_filesystem_storage(str(path)))
@@ -162,7 +165,7 @@ def unsharded_variant(folder: Path, views: list[tuple[dict, dict]], n_frames: in
     for v, (_, arrays) in enumerate(views):
         for k, a in arrays.items():
             out = root.create_array(f"{v}/{k}", shape=a.shape, dtype=a.dtype, chunks=(1, *a.shape[1:]),
-                                    compressors=[_compressor()])
+                                    compressors=[compressor(a.dtype)])
             out[...] = a
     session.commit("unsharded")
     files = count_files(path)

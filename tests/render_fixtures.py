@@ -19,8 +19,11 @@ def write_asset_episode(
     n_frames: int = 3,
     episode_id: str = "ep0",
     with_hand: bool = True,
+    copies: int = 1,
 ):
-    """Create a dataset holding one procedural asset and one episode of link poses driven over its joint range."""
+    """Create a dataset holding one procedural asset and one episode of link poses driven over its joint range.
+
+    `copies` > 1 adds identical episodes named `{episode_id}_1`, `{episode_id}_2`, ... (multi-episode runs)."""
     import sapien
 
     from contactart_data.assets import generate_instance, load_articulation, load_asset_meta
@@ -80,6 +83,8 @@ def write_asset_episode(
     with ds.write("test episode") as batch:
         batch.add_asset(meta["id"], folder, meta)
         batch.add_episode(episode_id, attrs, arrays)
+        for i in range(1, copies):
+            batch.add_episode(f"{episode_id}_{i}", attrs, arrays)
     return Dataset.open(ds_path), meta
 
 

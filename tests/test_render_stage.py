@@ -88,6 +88,50 @@ def test_segmentation_and_depth_match_projected_meshes(stores):
     assert np.median(np.concatenate(land)) < 2e-3
 
 
+def test_pipelined_frames_equal_frame_by_frame(stores):
+    # render_frames submits frame t+1 before converting frame t; the pictures must still be frame t's own.
+    from contactart_data.conventions.camera import extrinsics_from_sapien_pose, intrinsics_matrix, look_at
+    from contactart_data.render.cameras import Camera
+    from contactart_data.render.scene import EpisodeScene
+
+    ds = Dataset.open(stores["a"])
+    ep = ds.episode("ep0")
+    meta = ds.asset_meta(ep.attrs["asset_id"])
+    verts, faces, _ = hand_vertices(ds, ep)
+    scene = EpisodeScene(
+        ds.export_asset(ep.attrs["asset_id"], stores["root"] / "pipelined"),
+        meta,
+        ep.attrs["link_names"],
+        ep["sim/link_pose"],
+        verts,
+        faces,
+    )
+    # A low camera that sees past the table, so the background colour path is exercised.
+    lo, hi = np.asarray(meta["bbox"]["min"]), np.asarray(meta["bbox"]["max"])
+    centre = (lo + hi) / 2
+    pose = look_at(centre + [1.2, 0.3, 0.05], centre)
+    cam = Camera(160, 120, intrinsics_matrix(150.0, 150.0, 80.0, 60.0), extrinsics_from_sapien_pose(pose))
+    scene.set_camera(cam)
+    appearance = scene.default_appearance()
+    appearance["background"] = [0.2, 0.4, 0.6]
+    scene.apply_appearance(appearance)
+    n = scene.n_frames
+    rgb = np.zeros((n, 120, 160, 3), np.uint8)
+    depth = np.zeros((n, 120, 160), np.float32)
+    seg = np.zeros((n, 120, 160), np.int16)
+    assert scene.render_frames(rgb, depth, seg) == []
+    for t in range(n):
+        frame = scene.render_frame(t)
+        assert np.array_equal(frame.rgb, rgb[t]) and np.array_equal(frame.depth, depth[t])
+        assert np.array_equal(frame.segmentation, seg[t])
+    # The frames differ (drawer and hand move), so a frame shifted by one would have been caught.
+    assert all(not np.array_equal(depth[t], depth[t + 1]) for t in range(n - 1))
+    miss = depth[0] == 0
+    assert 100 < miss.sum() < miss.size - 100, "the camera should see both the scene and past the table"
+    assert (rgb[0][miss] == [51, 102, 153]).all() and (seg[0][miss] == 0).all()
+    assert not (rgb[0][~miss] == [51, 102, 153]).all(axis=-1).all()
+
+
 def test_rerun_renders_nothing(stores):
     before = len(Dataset.open(stores["a"]).log())
     again = render_dataset(stores["a"], OPTS, progress=False)
@@ -175,3 +219,51 @@ def test_cli(stores, tmp_path):
     assert "rendered 0 views" in result.output
     result = runner.invoke(render, [str(stores["a"]), "--shader", "fancy"])
     assert isinstance(result.exception, ContactArtError)
+
+
+@pytest.mark.parametrize("where", ["writer", "renderer"])
+def test_a_failing_episode_leaves_the_committed_ones(tmp_path, monkeypatch, where):
+    # Episodes commit on the writer thread while the next one renders: a failure in either place must leave
+    # the episodes before it committed, nothing of the failing one, and a store that a re-run completes.
+    from contactart_data.errors import StoreError
+    from contactart_data.render.scene import EpisodeScene
+    from contactart_data.store import WriteBatch, problems
+
+    write_asset_episode(tmp_path / "ds", tmp_path / "assets", category="drawer", seed=1, n_frames=2, copies=3)
+    opts = RenderOptions(views=2, width=64, height=48, stereo="none")
+    shutil.copytree(tmp_path / "ds", tmp_path / "clean")
+    if where == "writer":
+        add_view = WriteBatch.add_view
+
+        def failing_add_view(self, episode_id, view, attrs, arrays):
+            if episode_id == "ep0_1" and view == "1":
+                raise StoreError("disk full (planted)")
+            return add_view(self, episode_id, view, attrs, arrays)
+
+        monkeypatch.setattr(WriteBatch, "add_view", failing_add_view)
+    else:
+        render_frames = EpisodeScene.render_frames
+        calls = []
+
+        def failing_render_frames(self, *args, **kwargs):
+            calls.append(1)
+            if len(calls) == 4:  # the second view of the second episode
+                raise StoreError("renderer lost (planted)")
+            return render_frames(self, *args, **kwargs)
+
+        monkeypatch.setattr(EpisodeScene, "render_frames", failing_render_frames)
+    with pytest.raises(StoreError, match="planted"):
+        render_dataset(tmp_path / "ds", opts, progress=False)
+    ds = Dataset.open(tmp_path / "ds")
+    assert [ds.episode(e).view_ids() for e in ("ep0", "ep0_1", "ep0_2")] == [["0", "1"], [], []]
+    assert problems(tmp_path / "ds") == []
+    monkeypatch.undo()
+    again = render_dataset(tmp_path / "ds", opts, progress=False)
+    assert again.per_episode == {"ep0_1": ["0", "1"], "ep0_2": ["0", "1"]} and again.views_kept == 2
+    # The resumed store holds the same views, bit for bit, as an uninterrupted run.
+    render_dataset(tmp_path / "clean", opts, progress=False)
+    resumed, clean = Dataset.open(tmp_path / "ds"), Dataset.open(tmp_path / "clean")
+    for e in ("ep0", "ep0_1", "ep0_2"):
+        for v in ("0", "1"):
+            for n in ("rgb", "depth", "segmentation"):
+                assert np.array_equal(resumed.episode(e)[f"views/{v}/{n}"], clean.episode(e)[f"views/{v}/{n}"])

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import colorsys
 import contextlib
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ from contactart_data.render.stereo import ActiveStereoSensor, StereoConfig
 SHADERS = ("minimal", "default", "rt")
 BACKGROUND_LABEL, HAND_LABEL, FIRST_PART_LABEL = 0, 1, 2
 _HIDDEN = (0.0, 0.0, -1000.0)
+RENDER_SLEEP_SHARE = 0.7  # of the expected render time, slept while a writer thread has work
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -38,11 +40,19 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def linear_depth(zbuf: np.ndarray, near: float, far: float) -> np.ndarray:
     """Metric z-depth from SAPIEN's [0, 1] depth buffer (1 = far plane = nothing hit -> 0)."""
-    # float32 is enough: at 2 m with near 0.05, far 20 the rounding error is about 1e-5 m.
     zbuf = np.asarray(zbuf, dtype=np.float32)
-    z = np.float32(near * far) / (np.float32(far) - zbuf * np.float32(far - near))
-    z[zbuf >= 1.0] = 0.0
+    z = np.empty(zbuf.shape, np.float32)
+    np.copyto(z, 0.0, where=linear_depth_into(zbuf, near, far, z))
     return z
+
+
+def linear_depth_into(zbuf: np.ndarray, near: float, far: float, out: np.ndarray) -> np.ndarray:
+    """Write near*far / (far - zbuf*(far - near)) into float32 `out`; return the mask of pixels that hit nothing."""
+    # float32 is enough: at 2 m with near 0.05, far 20 the rounding error is about 1e-5 m.
+    np.multiply(zbuf, np.float32(far - near), out=out)
+    np.subtract(np.float32(far), out, out=out)
+    np.divide(np.float32(near * far), out, out=out)
+    return zbuf >= 1.0
 
 
 def _to_uint8(color: np.ndarray) -> np.ndarray:
@@ -106,7 +116,7 @@ def uint8_color() -> Iterator[None]:
 
 
 class EpisodeScene:
-    """The scene of one episode; `render_view` yields its frames for one camera."""
+    """The scene of one episode; `render_frames` renders all its frames for the current camera."""
 
     def __init__(
         self,
@@ -223,6 +233,10 @@ class EpisodeScene:
         with uint8_color():
             self.sensor = ActiveStereoSensor(scene, self.mount, stereo) if stereo is not None else None
         self._background: np.ndarray | None = None  # uint8 colour of pixels where nothing was hit
+        self._background_cache: tuple[Any, np.ndarray] | None = None
+        self._submitted_at = 0.0
+        self._slept = False
+        self._render_times: list[float] = []  # seconds from take_picture to the colour picture, recent frames
 
     # -- per frame ---------------------------------------------------------------------------------------
     def set_frame(self, t: int) -> None:
@@ -350,33 +364,122 @@ class EpisodeScene:
         self, t: int, stereo_rng: np.random.Generator | None = None, keep_ir: bool = False
     ) -> Frame:
         """Render frame t with the current camera: RGB, clean depth, labels and (with a sensor) stereo depth."""
-        if self.camera is None:
+        w, h = self._require_camera()
+        frame = Frame(np.empty((h, w, 3), np.uint8), np.empty((h, w), np.float32), np.empty((h, w), np.int16))
+        self._submit(t)
+        self._convert(self._read(), frame.rgb, frame.depth, frame.segmentation)
+        if self.sensor is not None:
+            frame.stereo = self.sensor.capture(self._cam.intrinsics, self._camera_size, stereo_rng, keep_ir=keep_ir)
+        return frame
+
+    def render_frames(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        segmentation: np.ndarray,
+        stereo_rng: np.random.Generator | None = None,
+        keep_ir: bool = False,
+        on_frame: Callable[[], None] | None = None,
+        writer_busy: Callable[[], bool] | None = None,
+    ) -> list[dict[str, np.ndarray]]:
+        """Render every frame with the current camera into [T, H, W(, 3)] arrays; returns the stereo outputs.
+
+        Without a sensor, frame t+1 is submitted before frame t is converted, so lavapipe rasterises while
+        numpy converts (the sensor's IR cameras need the scene at frame t, so with one it runs in order).
+        `writer_busy` tells whether another thread has work; see `_await_render`."""
+        self._require_camera()
+        n = self.n_frames
+        stereo: list[dict[str, np.ndarray]] = []
+        if n == 0:
+            return stereo
+        self._submit(0)
+        for t in range(n):
+            self._await_render(writer_busy)
+            raw = self._read()
+            if self.sensor is None and t + 1 < n:
+                self._submit(t + 1)
+            self._convert(raw, rgb[t], depth[t], segmentation[t])
+            if self.sensor is not None:
+                stereo.append(
+                    self.sensor.capture(self._cam.intrinsics, self._camera_size, stereo_rng, keep_ir=keep_ir)
+                )
+                if t + 1 < n:
+                    self._submit(t + 1)
+            if on_frame is not None:
+                on_frame()
+        return stereo
+
+    def _await_render(self, writer_busy: Callable[[], bool] | None) -> None:
+        # SAPIEN's get_picture holds the GIL while it waits for the frame (a sleeping thread saw 29 ms gaps,
+        # docs/render.md), which starves a writer thread. While one has work, sleep through most of the
+        # expected render time first; the estimate comes from frames read without sleeping.
+        if writer_busy is None or not self._render_times or not writer_busy():
+            self._slept = False
+            return
+        expected = RENDER_SLEEP_SHARE * float(np.median(self._render_times))
+        remaining = expected - (time.perf_counter() - self._submitted_at)
+        if remaining > 0:
+            time.sleep(remaining)
+        self._slept = True
+
+    def _require_camera(self) -> tuple[int, int]:
+        if self.camera is None or self._camera_size is None:
             raise ContactArtError("set_camera() before rendering")
+        return self._camera_size
+
+    def _submit(self, t: int) -> None:
+        # take_picture only queues the frame; get_picture waits for it.
         self.set_frame(t)
         self.scene.update_render()
         self.camera.take_picture()
+        self._submitted_at = time.perf_counter()
+
+    def _read(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(colour, depth buffer or camera-space position, segmentation ids) of the last submitted frame."""
         color = self.camera.get_picture("Color")
-        if self.shader == "rt":
-            # The ray tracer has no depth buffer: camera-space position (OpenGL axes, -z forward), 0 on a miss.
-            position = self.camera.get_picture("Position")
-            depth = np.where(position[..., 2] < 0, -position[..., 2], 0.0).astype(np.float32)
-        else:
-            zbuf = self.camera.get_picture("GbufferDepth")
-            depth = linear_depth(zbuf.reshape(zbuf.shape[0], zbuf.shape[1]), self._cam.near, self._cam.far)
-        rgb = _to_uint8(color[..., :3])
-        if self._background is not None:
-            rgb = np.where((depth > 0)[..., None], rgb, self._background)
+        if not self._slept:
+            self._render_times.append(time.perf_counter() - self._submitted_at)
+            del self._render_times[:-8]
+        # The ray tracer has no depth buffer: camera-space position instead (OpenGL axes, -z forward).
+        zbuf = self.camera.get_picture("Position" if self.shader == "rt" else "GbufferDepth")
         # Actor-level ids: the minimal shader packs them with integer-mm positions, the others in Segmentation.
         if self.shader == "minimal":
             ids = self.camera.get_picture("PositionSegmentation")[..., 3]
         else:
-            ids = self.camera.get_picture("Segmentation")[..., 1].astype(np.int32)
+            ids = self.camera.get_picture("Segmentation")[..., 1]
+        return color, zbuf, ids
+
+    def _convert(self, raw, rgb: np.ndarray, depth: np.ndarray, segmentation: np.ndarray) -> None:
+        """Fill one frame's output images from its raw pictures, in place (OpenCV and numpy `out=`: no temporaries)."""
+        import cv2
+
+        color, zbuf, ids = raw
+        if self.shader == "rt":
+            np.negative(zbuf[..., 2], out=depth)
+            miss = depth <= 0
+        else:
+            miss = linear_depth_into(zbuf.reshape(depth.shape), self._cam.near, self._cam.far, depth)
+        np.copyto(depth, 0.0, where=miss)
+        if color.dtype == np.uint8:
+            _filled(rgb, cv2.cvtColor(color, cv2.COLOR_RGBA2RGB, dst=rgb))
+        else:
+            rgb[...] = _to_uint8(color[..., :3])
+        if self._background is not None:
+            _filled(rgb, cv2.copyTo(self._background_image(rgb.shape), miss.view(np.uint8), rgb))
         # Ids beyond the table map to the last entry, which is background.
-        labels = np.take(self._lut, ids, mode="clip")
-        stereo = None
-        if self.sensor is not None:
-            stereo = self.sensor.capture(self._cam.intrinsics, self._camera_size, stereo_rng, keep_ir=keep_ir)
-        return Frame(rgb, depth, labels, stereo)
+        np.take(self._lut, ids, mode="clip", out=segmentation)
+
+    def _background_image(self, shape: tuple[int, ...]) -> np.ndarray:
+        key = (shape, self._background.tobytes())
+        if self._background_cache is None or self._background_cache[0] != key:
+            self._background_cache = (key, np.broadcast_to(self._background, shape).copy())
+        return self._background_cache[1]
+
+
+def _filled(out: np.ndarray, result: np.ndarray) -> None:
+    # OpenCV writes into `dst` when it fits (contiguous, right size and type) and otherwise returns a new array.
+    if not np.may_share_memory(out, result):
+        out[...] = result
 
 
 def _direction_pose(direction: np.ndarray):

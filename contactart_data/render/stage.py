@@ -11,7 +11,8 @@ import multiprocessing
 import tempfile
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import wait as futures_wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -161,6 +162,7 @@ def render_episode(
     options: RenderOptions,
     work_dir: str | Path,
     on_frame: Callable[[], None] | None = None,
+    writer_busy: Callable[[], bool] | None = None,
 ) -> Iterator[tuple[str, dict[str, Any], dict[str, np.ndarray]]]:
     """Yield (view name, attrs, arrays) for each requested view index of one episode, rendered in order."""
     options.check()
@@ -195,23 +197,16 @@ def render_episode(
         rgb = np.empty((n, h, w, 3), np.uint8)
         depth = np.empty((n, h, w), np.float32)
         seg = np.empty((n, h, w), np.int16)
-        sdepth = np.empty((n, h, w), np.float32) if stereo_cfg else None
-        ir = [] if (stereo_cfg and options.save_ir) else None
-        for t in range(n):
-            frame = scene.render_frame(t, stereo_rng, keep_ir=ir is not None)
-            rgb[t], depth[t], seg[t] = frame.rgb, frame.depth, frame.segmentation
-            if sdepth is not None:
-                sdepth[t] = frame.stereo["stereo_depth"]
-                if ir is not None:
-                    ir.append((frame.stereo["ir_left"], frame.stereo["ir_right"]))
-            if on_frame is not None:
-                on_frame()
+        keep_ir = bool(stereo_cfg and options.save_ir)
+        stereo = scene.render_frames(
+            rgb, depth, seg, stereo_rng, keep_ir=keep_ir, on_frame=on_frame, writer_busy=writer_busy
+        )
         arrays = {"rgb": rgb, "depth": depth, "segmentation": seg}
-        if sdepth is not None:
-            arrays["stereo_depth"] = sdepth
-        if ir is not None:
-            arrays["ir_left"] = np.stack([p[0] for p in ir])
-            arrays["ir_right"] = np.stack([p[1] for p in ir])
+        if stereo_cfg is not None:
+            arrays["stereo_depth"] = np.stack([s["stereo_depth"] for s in stereo])
+        if keep_ir:
+            for side in ("ir_left", "ir_right"):
+                arrays[side] = np.stack([s[side] for s in stereo])
         yield str(v), view_attrs(cam, scene, options, v, appearance, labels, hand_identity), arrays
 
 
@@ -293,9 +288,8 @@ def render_dataset(
         bar = _Progress(total, progress)
         with bar:
             if workers <= 1 or len(todo) <= 1:
-                for eid, miss, _ in todo:
-                    added = _render_and_write(str(ds.path), eid, miss, options, work, bar.advance)
-                    summary.per_episode[eid] = added
+                jobs = [(eid, miss) for eid, miss, _ in todo]
+                summary.per_episode.update(_render_episodes(str(ds.path), jobs, options, work, bar.advance))
             else:
                 ctx = multiprocessing.get_context("spawn")
                 with ctx.Pool(min(workers, len(todo))) as pool:
@@ -303,6 +297,10 @@ def render_dataset(
                     for (eid, miss, n), added in zip(todo, pool.imap(_worker, jobs), strict=True):
                         summary.per_episode[eid] = added
                         bar.advance(len(miss) * n)
+                    # Let the workers exit on their own: terminating them (the context's exit) can leak
+                    # their semaphores, which the resource tracker then warns about.
+                    pool.close()
+                    pool.join()
     summary.episodes = len(todo)
     summary.views_added = sum(len(v) for v in summary.per_episode.values())
     summary.frames_rendered = total
@@ -312,28 +310,62 @@ def render_dataset(
 
 def _worker(job) -> list[str]:
     path, eid, miss, options, work = job
-    return _render_and_write(path, eid, miss, options, Path(work), None)
+    return _render_episodes(path, [(eid, miss)], options, Path(work), None)[eid]
 
 
-def _render_and_write(
-    path: str, eid: str, views: list[int], options: RenderOptions, work: Path, advance
-) -> list[str]:
-    """Render views of one episode and add them in one batch (the commit happens when all are added)."""
+def _render_episodes(
+    path: str, jobs: list[tuple[str, list[int]]], options: RenderOptions, work: Path, advance
+) -> dict[str, list[str]]:
+    """Render the given views of each episode in order; returns the view names added per episode.
+
+    One writer thread compresses and writes each view while the next one renders, and commits each episode's
+    batch (one commit per episode) while the next episode renders. At most two views are in memory: the
+    one being written and the one being rendered."""
     from contactart_data.store import Dataset
 
     ds = Dataset.open(path)
     tick = (lambda: advance(1)) if advance is not None else None
-    message = f"render {eid}: views {','.join(map(str, views))} ({options.width}x{options.height})"
-    with ds.write(message) as batch, ThreadPoolExecutor(1, thread_name_prefix="view-writer") as writer:
-        # Each view is compressed and written on one writer thread while the next view renders; the commit at
-        # the end of the block makes them all visible at once.
-        futures = []
-        for name, attrs, arrays in render_episode(ds, eid, views, options, work, on_frame=tick):
-            if futures:
-                futures[-1][1].result()  # at most two views in memory: the one writing and the one rendering
-            futures.append((name, writer.submit(batch.add_view, eid, name, attrs, arrays)))
-        added = [name for name, fut in futures if fut.result()]
+    added: dict[str, list[str]] = {}
+    pending: list[Future] = []  # the writer's jobs, in order; only the last can still be running
+
+    def writer_busy() -> bool:
+        return bool(pending) and not pending[-1].done()
+
+    with ThreadPoolExecutor(1, thread_name_prefix="view-writer") as writer:
+        try:
+            for eid, views in jobs:
+                message = f"render {eid}: views {','.join(map(str, views))} ({options.width}x{options.height})"
+                scope = ds.write(message)
+                batch = scope.__enter__()
+                writes: list[tuple[str, Future]] = []
+                try:
+                    for name, attrs, arrays in render_episode(
+                        ds, eid, views, options, work, on_frame=tick, writer_busy=writer_busy
+                    ):
+                        if pending:
+                            pending[-1].result()  # also raises what failed on the writer
+                        writes.append((name, writer.submit(batch.add_view, eid, name, attrs, arrays)))
+                        pending.append(writes[-1][1])
+                except BaseException as exc:
+                    futures_wait(pending)
+                    scope.__exit__(type(exc), exc, exc.__traceback__)  # discards the episode's batch
+                    raise
+                pending.append(writer.submit(_commit_episode, scope, eid, writes, added))
+        finally:
+            futures_wait(pending)
+        for fut in pending:
+            fut.result()
     return added
+
+
+def _commit_episode(scope, eid: str, writes: list[tuple[str, Future]], added: dict[str, list[str]]) -> None:
+    # Runs on the writer thread after the episode's view writes (same thread, so they are done).
+    failed = next((f.exception() for _, f in writes if f.exception() is not None), None)
+    if failed is not None:
+        scope.__exit__(type(failed), failed, failed.__traceback__)
+        raise failed
+    scope.__exit__(None, None, None)  # the commit
+    added[eid] = [name for name, fut in writes if fut.result()]
 
 
 class _Progress:

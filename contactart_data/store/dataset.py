@@ -83,10 +83,23 @@ def default_root_attrs(categories: list[str], split_seed: int, description: str)
     }
 
 
-def _compressor() -> BloscCodec:
-    # zstd level 3; typesize and shuffle are left to zarr, which sets them from the dtype
-    # (byte shuffle for multi-byte types, bit shuffle for uint8).
-    return BloscCodec(cname="zstd", clevel=3)
+BLOSC_LEVEL = 1
+
+
+def blosc_shuffle(dtype: Any) -> str:
+    """The Blosc shuffle of a stored dtype: byte shuffle for multi-byte types, bit shuffle for bool, none for bytes."""
+    dtype = np.dtype(dtype)
+    if dtype == np.bool_:
+        return "bitshuffle"
+    return "shuffle" if dtype.itemsize > 1 else "noshuffle"
+
+
+def compressor(dtype: Any) -> BloscCodec:
+    """The codec of every stored array: Blosc zstd at BLOSC_LEVEL with the dtype's shuffle."""
+    # zstd 1 without shuffle for uint8 colour compresses rendered views 2.7x faster than zstd 3 with zarr's
+    # default bit shuffle, for 6% more bytes over all view arrays (docs/format.md).
+    dtype = np.dtype(dtype)
+    return BloscCodec(cname="zstd", clevel=BLOSC_LEVEL, shuffle=blosc_shuffle(dtype), typesize=dtype.itemsize)
 
 
 def _is_image(shape: tuple[int, ...]) -> bool:
@@ -533,7 +546,7 @@ class WriteBatch:
         group = self.root.create_group(f"assets/{asset_id}")
         arr = np.frombuffer(blob, dtype=np.uint8)
         group.create_array("bundle", shape=arr.shape, dtype=arr.dtype, chunks=(max(1, arr.size),),
-                           compressors=[_compressor()], fill_value=0)[...] = arr
+                           compressors=[compressor(arr.dtype)], fill_value=0)[...] = arr
         group.attrs.update({"meta": meta, "sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob)})
         return True
 
@@ -621,8 +634,11 @@ def _write_arrays(group: zarr.Group, arrays: dict[str, np.ndarray], per_frame: b
             dtype=arr.dtype,
             chunks=chunks,
             shards=shards,
-            compressors=[_compressor()],
+            compressors=[compressor(arr.dtype)],
             fill_value=0,
+            # Skips zarr's per-chunk "all fill value?" scan: a third of the write CPU of a rendered view
+            # (7.6 instead of 12 ms per 640x480 frame-view). All-zero chunks are then stored, compressed to bytes.
+            config={"write_empty_chunks": True},
         )
         if arr.size:
             out[...] = arr
