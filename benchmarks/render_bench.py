@@ -57,27 +57,25 @@ def main(argv: list[str] | None = None) -> None:
     from contactart_data.render.stereo_eval import box_scene, rgb_camera
     from contactart_data.sim import shared_renderer
 
+    def new_scene_first_picture() -> None:
+        scene, _ = box_scene()
+        _, cam, _, _ = rgb_camera(scene, 64, 48)
+        scene.update_render()
+        cam.take_picture()
+        cam.get_picture("Color")
+
     shared_renderer()
     t_renderer = time.perf_counter() - t0
-    scene, _ = box_scene()
-    _, cam, _, _ = rgb_camera(scene, 64, 48)
-    scene.update_render()
-    cam.take_picture()
-    cam.get_picture("Color")
+    new_scene_first_picture()
     t_first = time.perf_counter() - t0
     t1 = time.perf_counter()
-    scene2, _ = box_scene()
-    _, cam2, _, _ = rgb_camera(scene2, 64, 48)
-    scene2.update_render()
-    cam2.take_picture()
-    cam2.get_picture("Color")
+    new_scene_first_picture()
     t_second = time.perf_counter() - t1
     rows += [
         ("start-up: renderer created", f"{t_renderer:.2f} s"),
         ("start-up: first frame of the process (incl. renderer)", f"{t_first:.2f} s"),
         ("start-up: a later new scene + first frame", f"{t_second:.2f} s"),
     ]
-    del scene, cam, scene2, cam2
 
     from render_fixtures import write_asset_episode
 

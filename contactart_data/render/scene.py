@@ -42,17 +42,19 @@ def linear_depth(zbuf: np.ndarray, near: float, far: float) -> np.ndarray:
     """Metric z-depth from SAPIEN's [0, 1] depth buffer (1 = far plane = nothing hit -> 0)."""
     zbuf = np.asarray(zbuf, dtype=np.float32)
     z = np.empty(zbuf.shape, np.float32)
-    np.copyto(z, 0.0, where=linear_depth_into(zbuf, near, far, z))
+    linear_depth_into(zbuf, near, far, z)
     return z
 
 
 def linear_depth_into(zbuf: np.ndarray, near: float, far: float, out: np.ndarray) -> np.ndarray:
-    """Write near*far / (far - zbuf*(far - near)) into float32 `out`; return the mask of pixels that hit nothing."""
+    """`linear_depth` written into float32 `out`; returns the mask of pixels that hit nothing (set to 0)."""
     # float32 is enough: at 2 m with near 0.05, far 20 the rounding error is about 1e-5 m.
     np.multiply(zbuf, np.float32(far - near), out=out)
     np.subtract(np.float32(far), out, out=out)
     np.divide(np.float32(near * far), out, out=out)
-    return zbuf >= 1.0
+    miss = zbuf >= 1.0
+    np.copyto(out, 0.0, where=miss)
+    return miss
 
 
 def _to_uint8(color: np.ndarray) -> np.ndarray:
@@ -235,7 +237,6 @@ class EpisodeScene:
         self._background: np.ndarray | None = None  # uint8 colour of pixels where nothing was hit
         self._background_cache: tuple[Any, np.ndarray] | None = None
         self._submitted_at = 0.0
-        self._slept = False
         self._render_times: list[float] = []  # seconds from take_picture to the colour picture, recent frames
 
     # -- per frame ---------------------------------------------------------------------------------------
@@ -367,7 +368,7 @@ class EpisodeScene:
         w, h = self._require_camera()
         frame = Frame(np.empty((h, w, 3), np.uint8), np.empty((h, w), np.float32), np.empty((h, w), np.int16))
         self._submit(t)
-        self._convert(self._read(), frame.rgb, frame.depth, frame.segmentation)
+        self._convert(self._read(timed=True), frame.rgb, frame.depth, frame.segmentation)
         if self.sensor is not None:
             frame.stereo = self.sensor.capture(self._cam.intrinsics, self._camera_size, stereo_rng, keep_ir=keep_ir)
         return frame
@@ -394,8 +395,8 @@ class EpisodeScene:
             return stereo
         self._submit(0)
         for t in range(n):
-            self._await_render(writer_busy)
-            raw = self._read()
+            slept = self._await_render(writer_busy)
+            raw = self._read(timed=not slept)
             if self.sensor is None and t + 1 < n:
                 self._submit(t + 1)
             self._convert(raw, rgb[t], depth[t], segmentation[t])
@@ -409,18 +410,18 @@ class EpisodeScene:
                 on_frame()
         return stereo
 
-    def _await_render(self, writer_busy: Callable[[], bool] | None) -> None:
+    def _await_render(self, writer_busy: Callable[[], bool] | None) -> bool:
         # SAPIEN's get_picture holds the GIL while it waits for the frame (a sleeping thread saw 29 ms gaps,
         # docs/render.md), which starves a writer thread. While one has work, sleep through most of the
         # expected render time first; the estimate comes from frames read without sleeping.
+        # Returns whether it slept (such a frame's wait says nothing about the render time).
         if writer_busy is None or not self._render_times or not writer_busy():
-            self._slept = False
-            return
+            return False
         expected = RENDER_SLEEP_SHARE * float(np.median(self._render_times))
         remaining = expected - (time.perf_counter() - self._submitted_at)
         if remaining > 0:
             time.sleep(remaining)
-        self._slept = True
+        return True
 
     def _require_camera(self) -> tuple[int, int]:
         if self.camera is None or self._camera_size is None:
@@ -434,10 +435,12 @@ class EpisodeScene:
         self.camera.take_picture()
         self._submitted_at = time.perf_counter()
 
-    def _read(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(colour, depth buffer or camera-space position, segmentation ids) of the last submitted frame."""
+    def _read(self, timed: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(colour, depth buffer or camera-space position, segmentation ids) of the last submitted frame.
+
+        `timed`: keep this frame's submit-to-colour time for the render-time estimate."""
         color = self.camera.get_picture("Color")
-        if not self._slept:
+        if timed:
             self._render_times.append(time.perf_counter() - self._submitted_at)
             del self._render_times[:-8]
         # The ray tracer has no depth buffer: camera-space position instead (OpenGL axes, -z forward).
@@ -457,9 +460,9 @@ class EpisodeScene:
         if self.shader == "rt":
             np.negative(zbuf[..., 2], out=depth)
             miss = depth <= 0
+            np.copyto(depth, 0.0, where=miss)
         else:
             miss = linear_depth_into(zbuf.reshape(depth.shape), self._cam.near, self._cam.far, depth)
-        np.copyto(depth, 0.0, where=miss)
         if color.dtype == np.uint8:
             _filled(rgb, cv2.cvtColor(color, cv2.COLOR_RGBA2RGB, dst=rgb))
         else:

@@ -98,8 +98,7 @@ def compressor(dtype: Any) -> BloscCodec:
     """The codec of every stored array: Blosc zstd at BLOSC_LEVEL with the dtype's shuffle."""
     # zstd 1 without shuffle for uint8 colour compresses rendered views 2.7x faster than zstd 3 with zarr's
     # default bit shuffle, for 6% more bytes over all view arrays (docs/format.md).
-    dtype = np.dtype(dtype)
-    return BloscCodec(cname="zstd", clevel=BLOSC_LEVEL, shuffle=blosc_shuffle(dtype), typesize=dtype.itemsize)
+    return BloscCodec(cname="zstd", clevel=BLOSC_LEVEL, shuffle=blosc_shuffle(dtype))  # typesize: from the array
 
 
 def _is_image(shape: tuple[int, ...]) -> bool:
