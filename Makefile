@@ -7,14 +7,14 @@ setup:
 	bash .ci/setup.sh
 
 test: setup
-	$(VENV)/bin/ruff check contactart_data tests benchmarks
+	$(VENV)/bin/ruff check contactart_data tests benchmarks tools docs
 	$(PY) -m pytest -q -ra
 
 demo: setup
 	bash .ci/demo.sh
 
 lint: setup
-	$(VENV)/bin/ruff check contactart_data tests benchmarks
+	$(VENV)/bin/ruff check contactart_data tests benchmarks tools docs
 
 bench: setup
 	$(PY) benchmarks/store_bench.py

@@ -30,7 +30,7 @@ from contactart_data.label.contact import (
     posed_samples,
     surface_samples,
 )
-from contactart_data.record.stage import record_dataset
+from contactart_data.record.stage import RecordOptions, record_dataset
 from contactart_data.store import Dataset
 
 
@@ -48,7 +48,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "ds"
         for category in args.categories.split(","):
-            record_dataset(path, category, instances=[0], episodes_per_instance=1, progress=False, keep_failed=True)
+            record_dataset(path, category, RecordOptions(episodes_per_instance=1, keep_failed=True), instances=[0], progress=False)
             ds = Dataset.open(path)
             eid = next(e for e in ds.episode_ids() if ds.episode(e).attrs["category"] == category)
             ep = ds.episode(eid)
@@ -79,7 +79,7 @@ def pointclouds(tmp: Path, model, repeats: int) -> None:
     from contactart_data.render.stage import RenderOptions, render_dataset
 
     path = tmp / "pc"
-    record_dataset(path, "laptop", instances=[0], episodes_per_instance=1, fps=5.0, progress=False, keep_failed=True)
+    record_dataset(path, "laptop", RecordOptions(episodes_per_instance=1, fps=5.0, keep_failed=True), instances=[0], progress=False)
     render_dataset(path, RenderOptions(views=1, width=320, height=240, stereo_width=424), progress=False)
     ds = Dataset.open(path)
     eid = ds.episode_ids()[0]

@@ -18,15 +18,14 @@ from pathlib import Path
 
 def build_store(path: Path, instances: int, views: int, points: int) -> None:
     """laptop and drawer x `instances`, `views` views at 160x120, point clouds from stereo depth."""
-    from contactart_data.label import label_contacts
-    from contactart_data.record.stage import record_dataset
+    from contactart_data.label import LabelOptions, label_contacts
+    from contactart_data.record.stage import RecordOptions, record_dataset
     from contactart_data.render.stage import RenderOptions, render_dataset
 
     for category in ("laptop", "drawer"):
-        record_dataset(path, category, instances=list(range(instances)), episodes_per_instance=1, fps=5.0,
-                       progress=False)
+        record_dataset(path, category, RecordOptions(episodes_per_instance=1, fps=5.0), instances=list(range(instances)), progress=False)
     render_dataset(path, RenderOptions(views=views, width=160, height=120, stereo_width=424), progress=False)
-    label_contacts(path, points=points, depth="stereo", progress=False)
+    label_contacts(path, LabelOptions(points=points, depth="stereo"), progress=False)
 
 
 def raw_ceiling(path: str, points: int) -> tuple[int, float]:

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from contactart_data._version import __version__
 from contactart_data.errors import ContactArtError
-
-__version__ = "0.1.0"
 
 # The torch loaders are imported on first use, so `import contactart_data` stays cheap (no torch, no icechunk).
 _LAZY = {"PointCloudDataset", "FrameDataset", "SequenceDataset"}

@@ -11,6 +11,10 @@ class StoreError(ContactArtError):
     """The dataset store is missing, corrupt or of an unsupported schema."""
 
 
+class MissingArrayError(StoreError):
+    """A stored group has no array of the asked name (e.g. an episode recorded without a hand)."""
+
+
 class SchemaError(StoreError):
     """A stored array or attribute does not follow the schema."""
 

@@ -14,9 +14,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from contactart_data.assets import CATEGORIES, generate_instance, import_partnet, load_asset_meta
+from contactart_data.assets import generate_instance, import_partnet, load_asset_meta
 from contactart_data.assets.check import load_articulation
 from contactart_data.conventions.camera import look_at
+from contactart_data.conventions.categories import CATEGORIES
 
 REPO = Path(__file__).resolve().parents[1]
 TILE = 256

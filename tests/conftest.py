@@ -35,3 +35,4 @@ def hand_video() -> Path:
     if not HAND_VIDEO.is_file():
         pytest.skip(f"shared hand video not found at {HAND_VIDEO} (needs ../shared beside the checkout)")
     return HAND_VIDEO
+

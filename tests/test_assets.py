@@ -14,7 +14,6 @@ import trimesh
 from click.testing import CliRunner
 
 from contactart_data.assets import (
-    CATEGORIES,
     drive_joints,
     generate_instance,
     import_partnet,
@@ -28,6 +27,7 @@ from contactart_data.assets import (
 )
 from contactart_data.assets.mesh import link_mesh
 from contactart_data.conventions import nocs
+from contactart_data.conventions.categories import CATEGORIES
 from contactart_data.errors import AssetError
 
 SEEDS = range(16)

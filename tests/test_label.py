@@ -7,10 +7,11 @@ import pytest
 import torch
 import trimesh
 
+from contactart_data.conventions.labelsets import object_set_name
 from contactart_data.errors import ContactArtError
 from contactart_data.hand import HandLayer, load_hand_model
-from contactart_data.label import label_contacts, labelset_name, point_mesh_distance
-from contactart_data.record.stage import record_dataset
+from contactart_data.label import LabelOptions, label_contacts, point_mesh_distance
+from contactart_data.record.stage import RecordOptions, record_dataset
 from contactart_data.store import Dataset, validate
 
 THRESHOLD = 0.005
@@ -57,12 +58,12 @@ def test_flat_part_at_known_offset(hand, offset, expected):
 def recorded(tmp_path_factory):
     path = tmp_path_factory.mktemp("label") / "ds"
     for category in ("laptop", "drawer", "safe", "microwave", "trashcan"):
-        record_dataset(path, category, instances=[0], episodes_per_instance=1, progress=False)
+        record_dataset(path, category, RecordOptions(episodes_per_instance=1), instances=[0], progress=False)
     return path
 
 
 def test_labels_agree_with_physics(recorded):
-    summary = label_contacts(recorded, threshold=THRESHOLD, progress=False)
+    summary = label_contacts(recorded, LabelOptions(threshold=THRESHOLD), progress=False)
     print("agreement by category:", summary.agreement)
     assert set(summary.agreement) == {"laptop", "drawer", "safe", "microwave", "trashcan"}
     for category, share in summary.agreement.items():
@@ -70,26 +71,27 @@ def test_labels_agree_with_physics(recorded):
     ds = Dataset.open(recorded)
     for eid in ds.episode_ids():
         ep = ds.episode(eid)
-        labels = ep.group[f"labels/{summary.labelset}"]
-        distance, contact = labels["distance"][...], labels["contact"][...]
+        labels = f"labels/{summary.labelset}"
+        distance, contact = ep[f"{labels}/distance"], ep[f"{labels}/contact"]
+        attrs = ep.label_attrs(summary.labelset)
         assert distance.dtype == np.float16 and contact.dtype == bool
-        assert contact.shape == (ep.attrs["n_frames"], labels.attrs["surface_samples"])
-        assert labels.attrs["surface_samples"] >= 4096
+        assert contact.shape == (ep.attrs["n_frames"], attrs["surface_samples"])
+        assert attrs["surface_samples"] >= 4096
         assert np.array_equal(contact, distance.astype(np.float32) < THRESHOLD) or (
             np.abs(distance[contact != (distance < THRESHOLD)].astype(np.float32) - THRESHOLD) < 1e-5
         ).all()
         assert contact.any(), eid  # scripted episodes touch their object
-        assert np.bincount(labels["sample_links"][...]).min() > 0  # every part got samples
+        assert np.bincount(ep[f"{labels}/sample_links"]).min() > 0  # every part got samples
     validate(recorded)
 
 
 def test_relabel_is_deterministic_and_resumes(recorded, tmp_path):
     ds = Dataset.open(recorded)
     eid = ds.episode_ids()[0]
-    label_contacts(recorded, threshold=THRESHOLD, episodes=eid, progress=False)  # present or made now
-    first = label_contacts(recorded, threshold=0.01, episodes=eid, progress=False)
+    label_contacts(recorded, LabelOptions(threshold=THRESHOLD), episodes=eid, progress=False)  # present or made now
+    first = label_contacts(recorded, LabelOptions(threshold=0.01), episodes=eid, progress=False)
     assert first.labelled == 1
-    again = label_contacts(recorded, threshold=0.01, episodes=eid, progress=False)
+    again = label_contacts(recorded, LabelOptions(threshold=0.01), episodes=eid, progress=False)
     assert (again.labelled, again.skipped) == (0, 1)
     # Another threshold is a new set beside the old one, and recomputing gives identical arrays.
     from contactart_data.hand import load_hand_model
@@ -97,18 +99,18 @@ def test_relabel_is_deterministic_and_resumes(recorded, tmp_path):
 
     ds = Dataset.open(recorded)
     attrs, arrays = label_episode(ds, eid, 0.01, "auto", tmp_path, load_hand_model())
-    stored = ds.episode(eid).group[f"labels/{labelset_name(0.01, 'auto')}"]
+    ep = ds.episode(eid)
     for name, value in arrays.items():
-        assert np.array_equal(stored[name][...], value), name
-    assert labelset_name(0.01, "auto") in ds.episode(eid).label_sets()
-    assert labelset_name(THRESHOLD, "auto") in ds.episode(eid).label_sets()
+        assert np.array_equal(ep[f"labels/{object_set_name(0.01, 'auto')}/{name}"], value), name
+    assert object_set_name(0.01, "auto") in ep.label_sets()
+    assert object_set_name(THRESHOLD, "auto") in ep.label_sets()
 
 
 def test_bad_label_input(recorded, tmp_path):
-    with pytest.raises(ContactArtError, match="--threshold must be > 0"):
-        label_contacts(recorded, threshold=0.0)
-    with pytest.raises(ContactArtError, match="--surface-samples must be 'auto' or a count"):
-        label_contacts(recorded, surface_samples="many")
+    with pytest.raises(ContactArtError, match="threshold= must be > 0"):
+        label_contacts(recorded, LabelOptions(threshold=0.0))
+    with pytest.raises(ContactArtError, match="surface_samples= must be 'auto' or a count"):
+        label_contacts(recorded, LabelOptions(surface_samples="many"))
     with pytest.raises(ContactArtError, match="'nope-\\*' matches no episode"):
         label_contacts(recorded, episodes="nope-*")
     empty = tmp_path / "empty"

@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 from contactart_data.conventions.camera import backproject
+from contactart_data.conventions.labelsets import pointcloud_set_name
 from contactart_data.conventions.nocs import box_corners, nocs_to_points
 from contactart_data.hand import load_hand_model
-from contactart_data.label import label_contacts
-from contactart_data.label.stage import label_view, pointcloud_set_name
-from contactart_data.record.stage import record_dataset
+from contactart_data.label import LabelOptions, label_contacts
+from contactart_data.label.stage import label_view
+from contactart_data.record.stage import RecordOptions, record_dataset
 from contactart_data.render.stage import RenderOptions, render_dataset
 from contactart_data.store import Dataset, validate
 
@@ -20,9 +21,9 @@ POINTS, THRESHOLD = 512, 0.005
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory, renderer):
     path = tmp_path_factory.mktemp("pc") / "ds"
-    record_dataset(path, "laptop", instances=[0], episodes_per_instance=1, fps=5.0, progress=False)
+    record_dataset(path, "laptop", RecordOptions(episodes_per_instance=1, fps=5.0), instances=[0], progress=False)
     render_dataset(path, RenderOptions(views=1, width=160, height=120, stereo_width=424), progress=False)
-    summary = label_contacts(path, points=POINTS, depth="both", progress=False)
+    summary = label_contacts(path, LabelOptions(points=POINTS, depth="both"), progress=False)
     assert summary.clouds == 2  # one view x (stereo, clean)
     return path
 
@@ -31,9 +32,20 @@ def _sets(path):
     ds = Dataset.open(path)
     eid = ds.episode_ids()[0]
     ep = ds.episode(eid)
-    clean = ep.group[f"labels/{pointcloud_set_name('0', 'clean', POINTS, THRESHOLD)}"]
-    stereo = ep.group[f"labels/{pointcloud_set_name('0', 'stereo', POINTS, THRESHOLD)}"]
+    clean = _LabelSet(ep, pointcloud_set_name("0", "clean", POINTS, THRESHOLD))
+    stereo = _LabelSet(ep, pointcloud_set_name("0", "stereo", POINTS, THRESHOLD))
     return ds, ep, clean, stereo
+
+
+class _LabelSet:
+    """One label set through the store's typed read API: set["seg"] is the zarr array, .attrs its attributes."""
+
+    def __init__(self, ep, name: str):
+        self.ep, self.name = ep, name
+        self.attrs = ep.label_attrs(name)
+
+    def __getitem__(self, key: str):
+        return self.ep.array(f"labels/{self.name}/{key}")
 
 
 def test_nocs_of_clean_points_round_trip(rendered):

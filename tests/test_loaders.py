@@ -4,6 +4,7 @@ determinism across worker counts and start methods, transforms and errors."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -12,13 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from store_fixtures import set_stored_hand_model
 
 from contactart_data import ContactArtError, FrameDataset, PointCloudDataset, SequenceDataset
 from contactart_data.conventions.nocs import box_corners, points_to_nocs
-from contactart_data.label import label_contacts
+from contactart_data.label import LabelOptions, label_contacts
 from contactart_data.loaders import Compose, Dropout, Jitter, RotateUp, collate
-from contactart_data.loaders.index import set_name, split_of
-from contactart_data.record.stage import record_dataset
+from contactart_data.loaders.index import split_of
+from contactart_data.record.stage import RecordOptions, record_dataset
 from contactart_data.render.stage import RenderOptions, render_dataset
 from contactart_data.store import Dataset
 
@@ -33,13 +35,13 @@ def store(tmp_path_factory, renderer):
     """laptop x 2 + drawer x 2 instances tagged v1, then one more laptop instance appended (about 1 minute)."""
     path = tmp_path_factory.mktemp("loaders") / "ds"
     for category in ("laptop", "drawer"):
-        record_dataset(path, category, instances=[0, 1], episodes_per_instance=1, fps=5.0, progress=False)
+        record_dataset(path, category, RecordOptions(episodes_per_instance=1, fps=5.0), instances=[0, 1], progress=False)
     render_dataset(path, OPTS, progress=False)
-    label_contacts(path, points=POINTS, depth="both", progress=False)
+    label_contacts(path, LabelOptions(points=POINTS, depth="both"), progress=False)
     Dataset.open(path).tag("v1")
-    record_dataset(path, "laptop", instances=[2], episodes_per_instance=1, fps=5.0, progress=False)
+    record_dataset(path, "laptop", RecordOptions(episodes_per_instance=1, fps=5.0), instances=[2], progress=False)
     render_dataset(path, OPTS, progress=False)
-    label_contacts(path, points=POINTS, depth="both", progress=False)
+    label_contacts(path, LabelOptions(points=POINTS, depth="both"), progress=False)
     return path
 
 
@@ -74,12 +76,6 @@ def _check_shapes(s, P, J, N=POINTS, prefix=()):
         want = (*prefix, *(dims.get(d, d) for d in shape))
         assert tuple(s[key].shape) == want, (key, tuple(s[key].shape), want)
         assert s[key].dtype == dtype, (key, s[key].dtype)
-
-
-def test_set_name_matches_label_stage():
-    from contactart_data.label.stage import pointcloud_set_name
-
-    assert set_name("stereo", 1024, 0.005, "3") == pointcloud_set_name("3", "stereo", 1024, 0.005)
 
 
 def test_import_is_cheap():
@@ -272,6 +268,25 @@ def test_transforms_seeded_and_consistent(store):
     # Jitter and dropout keep shapes; dropout repeats kept points with their labels.
     d = _pc(store, transform=Compose([Jitter(), Dropout(0.5)]), seed=2)[i]
     _check_shapes(d, *_shape_pj(plain, i))
+
+
+def test_rotate_up_refuses_another_hand_model(store, tmp_path, monkeypatch):
+    """RotateUp poses the hand's rest wrist with the dataset's own hand model: a MANO dataset on a machine without
+    the MANO files, or a foreign model, is a one-line error naming the hashes (not stand-in wrists)."""
+    from contactart_data.errors import HandModelError
+    from contactart_data.hand import MANO_DIR_ENV, hand_model_identity, standin_hand_model
+
+    monkeypatch.delenv(MANO_DIR_ENV, raising=False)
+    have = hand_model_identity(standin_hand_model())["sha256"]
+    copy = tmp_path / "copy"
+    shutil.copytree(store, copy)
+    for identity, expected in [({"name": "mano", "side": "right", "sha256": "a" * 64}, ["no MANO folder", "a" * 64]),
+                               ({"name": "standin", "side": "right", "sha256": "b" * 64}, ["b" * 64, have])]:
+        set_stored_hand_model(copy, identity)
+        assert _pc(copy, depth="clean")[0]["points"].shape == (POINTS, 3)  # no hand posing: still readable
+        with pytest.raises(HandModelError) as err:
+            _pc(copy, depth="clean", transform=RotateUp())[0]
+        assert "\n" not in str(err.value) and all(t in str(err.value) for t in expected), str(err.value)
 
 
 def _shape_pj(ds, i):

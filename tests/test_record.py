@@ -16,7 +16,7 @@ from contactart_data.errors import ContactArtError
 from contactart_data.hand import load_hand_model
 from contactart_data.record import qa
 from contactart_data.record.episode import record_episode
-from contactart_data.record.stage import record_dataset
+from contactart_data.record.stage import RecordOptions, record_dataset
 from contactart_data.record.trajectory import Trajectory, TrajectoryError, load_trajectory, save_trajectory
 from contactart_data.store import Dataset, validate
 
@@ -201,16 +201,14 @@ def test_trajectory_round_trip_and_replay(tmp_path, laptop, hand_model):
 
 def test_record_stage_writes_and_resumes(tmp_path):
     path = tmp_path / "ds"
-    first = record_dataset(path, "laptop", instances=[0, 1], episodes_per_instance=1, progress=False,
-                           keep_failed=True)
+    first = record_dataset(path, "laptop", RecordOptions(episodes_per_instance=1, keep_failed=True), instances=[0, 1], progress=False)
     assert first.written == 2
     ds = Dataset.open(path)
     assert len(ds.episode_ids()) == 2
     assert ds.hand_model["name"] in ("standin", "mano")
     assert len(ds.asset_ids()) == 2
     validate(path)
-    again = record_dataset(path, "laptop", instances=[0, 1], episodes_per_instance=1, progress=False,
-                           keep_failed=True)
+    again = record_dataset(path, "laptop", RecordOptions(episodes_per_instance=1, keep_failed=True), instances=[0, 1], progress=False)
     assert (again.skipped, again.written) == (2, 0)
     with pytest.raises(ContactArtError, match="unknown category 'toaster'"):
         record_dataset(path, "toaster")

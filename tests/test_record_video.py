@@ -142,6 +142,53 @@ def test_camera_axes_map_into_the_object_frame():
     np.testing.assert_allclose(top @ [0, 0, -1], [0, 0, -1], atol=1e-12)
 
 
+# --- options ------------------------------------------------------------------------------------------------
+def test_default_options_check_and_are_frozen():
+    options = video.VideoOptions()
+    assert options.check() is options
+    assert (options.fps, options.fov_deg, options.standoff, options.max_missing) == (15.0, 60.0, 0.13, 0.25)
+    assert video.VideoOptions(motion_scale=(1, 1, 0.5), max_frames=2, max_missing=1.0, smooth_s=0).check()
+    with pytest.raises(AttributeError):
+        options.fps = 30.0  # frozen: one options object can be shared by every asset of a run
+
+
+@pytest.mark.parametrize(
+    ("bad", "message"),
+    [
+        ({"motion_scale": -1.0}, "motion_scale= must be non-negative, got -1.0"),
+        ({"motion_scale": (1.0, -0.5, 1.0)}, "motion_scale= must be non-negative"),
+        ({"motion_scale": (1.0, 2.0)}, "motion_scale= must be one number or three (x, y, z)"),
+        ({"fps": 0}, "fps= must be positive, got 0"),
+        ({"fps": float("nan")}, "fps= must be finite, got nan"),
+        ({"fps": "15"}, "fps= must be a number, got '15'"),
+        ({"standoff": float("nan")}, "standoff= must be finite, got nan"),
+        ({"motion_scale": float("inf")}, "motion_scale= must be finite"),
+        ({"max_missing": 1.5}, "max_missing= must be a fraction in [0, 1], got 1.5"),
+        ({"max_missing": -0.1}, "max_missing= must be a fraction in [0, 1], got -0.1"),
+        ({"focal_px": 0.0}, "focal_px= must be positive"),
+        ({"fov_deg": 180.0}, "fov_deg= must be in (1, 179)"),
+        ({"max_frames": 1}, "max_frames= must be an integer >= 2 or None"),
+        ({"fit_iterations": 0}, "fit_iterations= must be an integer >= 1"),
+        ({"smooth_s": -0.07}, "smooth_s= must be non-negative"),
+        ({"mirror": "yes"}, "mirror= must be True, False or None"),
+        ({"video_fps": 0.0}, "video_fps= must be positive"),
+    ],
+)
+def test_bad_options_name_the_parameter(bad, message):
+    with pytest.raises(video.VideoError) as exc:
+        video.VideoOptions(**bad).check()
+    assert _one_line(exc).startswith(message)
+
+
+def test_options_are_checked_before_the_video_is_opened(tmp_path):
+    # The bad option is reported, not the missing file: check() runs first and touches nothing.
+    with pytest.raises(video.VideoError) as exc:
+        video.video_trajectory(tmp_path / "nope.mp4", STUB_META, video.VideoOptions(fps=0))
+    assert _one_line(exc) == "fps= must be positive, got 0"
+    with pytest.raises(TypeError, match="VideoOptions"):
+        video.video_trajectory(tmp_path / "nope.mp4", STUB_META, {"fps": 15.0})
+
+
 # --- bad input ----------------------------------------------------------------------------------------------
 def test_bad_video_inputs_are_one_line_errors(tmp_path):
     with pytest.raises(ContactArtError) as exc:
@@ -164,7 +211,7 @@ def test_video_without_a_hand_is_a_clear_error(tmp_path, task_file):
         writer.write(np.full((240, 320, 3), 40 + 20 * i, dtype=np.uint8))
     writer.release()
     with pytest.raises(video.VideoError) as exc:
-        video.video_trajectory(path, STUB_META, model_path=task_file)
+        video.video_trajectory(path, STUB_META, video.VideoOptions(model_path=task_file))
     assert "a hand was found in 0 of 8 frames" in _one_line(exc)
 
 
@@ -194,9 +241,8 @@ def video_run(hand_video, task_file, tmp_path_factory):
     asset = generate_instance("microwave", 0, tmp_path_factory.mktemp("asset"))
     meta = load_asset_meta(asset)
     model = load_hand_model()
-    traj, report = video.video_trajectory(
-        hand_video, meta, fps=15.0, max_frames=N_FRAMES, hand_model=model, model_path=task_file
-    )
+    options = video.VideoOptions(fps=15.0, max_frames=N_FRAMES, model_path=task_file)
+    traj, report = video.video_trajectory(hand_video, meta, options, hand_model=model)
     return asset, meta, model, traj, report
 
 

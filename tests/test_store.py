@@ -17,7 +17,7 @@ import pytest
 import zarr
 
 from contactart_data.errors import SchemaError, StoreError
-from contactart_data.store import Dataset, problems, validate
+from contactart_data.store import SCHEMA_VERSION, Dataset, problems, validate
 from contactart_data.store.synthetic import synthetic_episode, synthetic_view
 
 REPO = Path(__file__).resolve().parents[1]
@@ -217,7 +217,7 @@ def test_validate_rejects_newer_schema_version(tmp_path):
     repo, session = _raw_session(path)
     zarr.open_group(session.store, mode="r+").attrs["schema_version"] = 99
     session.commit("from the future")
-    assert problems(path) == ["/: attribute schema_version: 99 is newer than this contactart_data reads (1)"]
+    assert problems(path) == [f"/: attribute schema_version: 99 is newer than this contactart_data reads ({SCHEMA_VERSION})"]
     with pytest.raises(StoreError, match="schema_version 99, newer"):
         Dataset.open(path)
 

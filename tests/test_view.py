@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 from pathlib import Path
 
 import pyarrow.compute as pc
 import pytest
 import rerun.chunk as rrc
+from store_fixtures import set_stored_hand_model
 
 from contactart_data.label import label_contacts
-from contactart_data.record.stage import record_dataset
+from contactart_data.record.stage import RecordOptions, record_dataset
 from contactart_data.store import Dataset
 
 EXE = str(Path(__file__).resolve().parents[1] / ".venv" / "bin" / "contactart")
@@ -19,7 +21,7 @@ EXE = str(Path(__file__).resolve().parents[1] / ".venv" / "bin" / "contactart")
 @pytest.fixture(scope="module")
 def labelled(tmp_path_factory):
     path = tmp_path_factory.mktemp("view") / "ds"
-    record_dataset(path, "laptop", instances=[0], episodes_per_instance=1, progress=False)
+    record_dataset(path, "laptop", RecordOptions(episodes_per_instance=1), instances=[0], progress=False)
     label_contacts(path, progress=False)
     return path
 
@@ -60,3 +62,34 @@ def test_view_bad_input(labelled, tmp_path):
     res = subprocess.run([EXE, "view", str(labelled), "--episode", eid, "--views", "7", "--save",
                           str(tmp_path / "x.rrd")], capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "has no view '7'" in res.stderr
+    assert list(tmp_path.iterdir()) == []  # no half-written recording
+
+
+def test_view_refuses_another_hand_model(labelled, tmp_path):
+    """A dataset recorded with another hand model (MANO here, absent on this machine; or another stand-in) is
+    a one-line error naming the hashes, not a viewer silently posing the stand-in's vertices."""
+    from contactart_data.hand import hand_model_identity, standin_hand_model
+
+    have = hand_model_identity(standin_hand_model())["sha256"]
+    copy = tmp_path / "copy"
+    shutil.copytree(labelled, copy)
+    eid = Dataset.open(copy).episode_ids()[0]
+    cases = [({"name": "mano", "side": "right", "sha256": "a" * 64}, ["no MANO folder is set", "a" * 64]),
+             ({"name": "standin", "side": "right", "sha256": "b" * 64}, ["b" * 64, have])]
+    for identity, expected in cases:
+        set_stored_hand_model(copy, identity)
+        res = subprocess.run([EXE, "view", str(copy), "--episode", eid, "--save", str(tmp_path / "x.rrd")],
+                             capture_output=True, text=True, timeout=300, env=_env_without_mano())
+        assert res.returncode == 2, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr, res.stderr
+        for text in expected:
+            assert text in res.stderr, (text, res.stderr)
+        assert not (tmp_path / "x.rrd").exists()
+
+
+def _env_without_mano() -> dict[str, str]:
+    import os
+
+    from contactart_data.hand import MANO_DIR_ENV
+
+    return {k: v for k, v in os.environ.items() if k != MANO_DIR_ENV}

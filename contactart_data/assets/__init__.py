@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from contactart_data.assets.check import drive_joints, load_articulation, sapien_link_poses
 from contactart_data.assets.meta import (
-    CATEGORIES,
     ROLES,
     describe,
     list_assets,
@@ -20,7 +19,6 @@ from contactart_data.assets.procedural import generate_instance, instance_id, sa
 from contactart_data.assets.urdf import link_poses, read_urdf
 
 __all__ = [
-    "CATEGORIES",
     "CATEGORY_MAP",
     "ROLES",
     "describe",

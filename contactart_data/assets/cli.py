@@ -9,9 +9,10 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from contactart_data.assets.meta import CATEGORIES, list_assets
+from contactart_data.assets.meta import list_assets
 from contactart_data.assets.partnet import import_partnet
 from contactart_data.assets.procedural import generate_instance
+from contactart_data.conventions.categories import CATEGORIES
 
 
 @click.group()

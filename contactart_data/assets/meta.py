@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import importlib.resources
 import json
 import os
 import shutil
@@ -22,7 +23,6 @@ from contactart_data.errors import AssetError
 SCHEMA_VERSION = 1
 META_FILE = "meta.json"
 URDF_FILE = "object.urdf"
-CATEGORIES = ("laptop", "drawer", "safe", "microwave", "trashcan")
 ROLES = ("base", "lid", "door", "drawer", "handle", "pedal", "other")
 FRAME = {
     "up": "+z",
@@ -31,7 +31,8 @@ FRAME = {
     "units": "m, rad",
     "rest": "every joint at its lower limit (closed); continuous joints at 0",
 }
-SCHEMA_PATH = Path(__file__).resolve().parents[2] / "schemas" / "asset_meta.schema.json"
+# Package data through importlib.resources: an installed wheel has no checkout around it to climb into.
+SCHEMA_PATH = importlib.resources.files("contactart_data") / "schemas" / "asset_meta.schema.json"
 
 
 @lru_cache(maxsize=1)

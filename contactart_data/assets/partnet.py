@@ -18,7 +18,6 @@ import numpy as np
 
 from contactart_data.assets.mesh import link_mesh, load_mesh_file
 from contactart_data.assets.meta import (
-    CATEGORIES,
     META_FILE,
     URDF_FILE,
     describe,
@@ -26,8 +25,8 @@ from contactart_data.assets.meta import (
     staged_dir,
     target_dict,
 )
-from contactart_data.assets.procedural import check_category
 from contactart_data.assets.urdf import Robot, link_poses, read_urdf, urdf_text
+from contactart_data.conventions.categories import CATEGORIES, check_category
 from contactart_data.conventions.frames import axis_angle_to_matrix, make_pose
 from contactart_data.errors import AssetError
 
@@ -93,7 +92,7 @@ def resolve_category(folder: Path, category: str | None) -> tuple[str, str | Non
         except json.JSONDecodeError as exc:
             raise AssetError(f"cannot parse {meta_path}: {exc}") from None
     if category is not None:
-        return check_category(category), model_cat
+        return check_category(category, AssetError), model_cat
     if model_cat is None:
         raise AssetError(f"missing {meta_path} (its model_cat names the category); pass --category")
     if model_cat not in CATEGORY_MAP:

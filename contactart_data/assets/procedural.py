@@ -10,7 +10,6 @@ import numpy as np
 from contactart_data.assets.categories import GENERATORS, Spec, joint_origin, recentre
 from contactart_data.assets.mesh import bounds, mtl_text, obj_text
 from contactart_data.assets.meta import (
-    CATEGORIES,
     META_FILE,
     URDF_FILE,
     describe,
@@ -19,17 +18,11 @@ from contactart_data.assets.meta import (
     target_dict,
 )
 from contactart_data.assets.urdf import Geom, Joint, Link, Robot, link_poses, urdf_text
+from contactart_data.conventions.categories import check_category
 from contactart_data.conventions.frames import make_pose
 from contactart_data.errors import AssetError
 
 GENERATOR_VERSION = 1
-
-
-def check_category(category: str) -> str:
-    """Return `category` if it is one of the five, else raise AssetError listing them."""
-    if category not in CATEGORIES:
-        raise AssetError(f"unknown category {category!r} (expected one of: {', '.join(CATEGORIES)})")
-    return category
 
 
 def instance_id(category: str, seed: int) -> str:
@@ -39,7 +32,7 @@ def instance_id(category: str, seed: int) -> str:
 
 def sample_params(category: str, seed: int) -> dict:
     """The shape parameters of instance `seed` of `category` (independent streams per category)."""
-    sample, _ = GENERATORS[check_category(category)]
+    sample, _ = GENERATORS[check_category(category, AssetError)]
     if int(seed) < 0:
         raise AssetError(f"seed must be >= 0, got {seed}")
     rng = np.random.default_rng([zlib.crc32(category.encode()), int(seed)])
@@ -48,7 +41,7 @@ def sample_params(category: str, seed: int) -> dict:
 
 def build_spec(category: str, params: dict) -> Spec:
     """Parts and joints of an instance, with the origin at the bottom centre of its rest box."""
-    _, build = GENERATORS[check_category(category)]
+    _, build = GENERATORS[check_category(category, AssetError)]
     return recentre(build(params))
 
 

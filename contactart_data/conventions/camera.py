@@ -8,6 +8,10 @@ import numpy as np
 # p_sapien = SAPIEN_FROM_OPENCV @ p_opencv
 SAPIEN_FROM_OPENCV = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
+# Clipping planes of every camera we render with (colour, depth and the stereo IR pair), metres: 5 cm is closer
+# than any camera preset places a camera, 20 m farther than any scene reaches.
+NEAR, FAR = 0.05, 20.0
+
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
     """4x4 world-from-camera pose of a SAPIEN camera at `eye` looking at `target` (its +x toward it)."""

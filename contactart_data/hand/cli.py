@@ -31,7 +31,7 @@ def info(mano_dir: str | None, side: str) -> None:
     import numpy as np
     import trimesh
 
-    from contactart_data.hand.model import hand_model_identity, load_hand_model
+    from contactart_data.hand import hand_model_identity, load_hand_model
 
     model = load_hand_model("auto", mano_dir, side)
     mesh = trimesh.Trimesh(model.v_template, model.f, process=False)

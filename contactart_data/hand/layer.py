@@ -22,7 +22,8 @@ import torch
 
 from contactart_data.conventions.keypoints import KEYPOINT_FROM_JOINTS_AND_TIPS, NUM_JOINTS
 from contactart_data.errors import HandModelError
-from contactart_data.hand.model import NUM_BETAS, HandModel, load_hand_model
+from contactart_data.hand.model import NUM_BETAS, HandModel
+from contactart_data.hand.resolve import load_hand_model
 from contactart_data.hand.rotations import axis_angle_to_matrix
 
 
@@ -187,17 +188,49 @@ def _rigid(rot: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
 _POSED_LAYERS: dict[int, tuple[HandModel, HandLayer]] = {}
 
 
+def _posed_layer(model: HandModel) -> HandLayer:
+    cached = _POSED_LAYERS.get(id(model))
+    if cached is None or cached[0] is not model:
+        cached = _POSED_LAYERS[id(model)] = (model, HandLayer(model, dtype=torch.float64))
+    return cached[1]
+
+
 def posed_vertices(model: HandModel, pose: np.ndarray, shape: np.ndarray, trans: np.ndarray) -> np.ndarray:
     """Hand mesh vertices [T, V, 3] (float64, metres) of MANO parameters pose [T,48], shape [10], trans [T,3].
 
     The one helper every stage uses to pose the recorded hand (render, labels, viewer)."""
-    cached = _POSED_LAYERS.get(id(model))
-    if cached is None or cached[0] is not model:
-        cached = _POSED_LAYERS[id(model)] = (model, HandLayer(model, dtype=torch.float64))
-    layer = cached[1]
+    layer = _posed_layer(model)
     pose = np.asarray(pose, dtype=np.float64).reshape(-1, 48)
     shape = np.broadcast_to(np.asarray(shape, dtype=np.float64).reshape(-1, 10), (len(pose), 10)).copy()
     with torch.no_grad():
         out = layer(torch.as_tensor(pose), torch.as_tensor(shape),
                     torch.as_tensor(np.asarray(trans, dtype=np.float64).reshape(-1, 3)))
     return out.vertices.numpy()
+
+
+# (id(model), shape bytes) -> (model, joints, keypoints); holding the model keeps its id from being reused.
+_REST: dict[tuple[int, bytes], tuple[HandModel, np.ndarray, np.ndarray]] = {}
+
+
+def rest_hand(model: HandModel, shape: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Joints [16, 3] and keypoints [21, 3] (float64, metres) of shape [10] at zero pose and zero translation.
+
+    joints[0] is the rest wrist J0, the centre MANO's global rotation turns about: x = Rg (v - J0) + J0 + t.
+    The one definition for the label stage, the loaders' transforms and the video operator (full-mesh float64
+    path, as the label stage has always used; cached per model and shape)."""
+    shape = np.asarray(shape, dtype=np.float64).reshape(10)
+    key = (id(model), shape.tobytes())
+    cached = _REST.get(key)
+    if cached is None or cached[0] is not model:
+        layer = _posed_layer(model)
+        with torch.no_grad():
+            out = layer(torch.zeros(1, 48, dtype=torch.float64), torch.as_tensor(shape[None].copy()))
+        if len(_REST) > 4096:  # bounded: one entry per (model, shape) seen
+            _REST.clear()
+        cached = _REST[key] = (model, out.joints[0].numpy(), out.keypoints[0].numpy())
+    return cached[1].copy(), cached[2].copy()
+
+
+def rest_wrist(model: HandModel, shape: np.ndarray) -> np.ndarray:
+    """The rest wrist J0 [3] (float64) of shape [10]: see `rest_hand`."""
+    return rest_hand(model, shape)[0][0]

@@ -25,7 +25,8 @@ from contactart_data.conventions.keypoints import JOINT_NAMES, NUM_JOINTS, PAREN
 from contactart_data.errors import HandModelError
 from contactart_data.hand.layer import HandLayer
 from contactart_data.hand.limits import joint_limits
-from contactart_data.hand.model import HandModel, load_hand_model
+from contactart_data.hand.model import HandModel
+from contactart_data.hand.resolve import load_hand_model
 from contactart_data.hand.rotations import (
     axis_angle_to_euler_xyz_np,
     euler_xyz_to_axis_angle_np,

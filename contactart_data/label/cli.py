@@ -6,16 +6,16 @@ import click
 from rich.console import Console
 from rich.table import Table
 
-from contactart_data.label.stage import label_contacts
+from contactart_data.label.stage import LabelOptions, label_contacts
 
 
 @click.command("label-contacts")
 @click.argument("dataset", type=click.Path())
-@click.option("--threshold", default=0.005, show_default=True, help="Contact distance threshold in metres.")
-@click.option("--surface-samples", default="auto", show_default=True,
+@click.option("--threshold", default=LabelOptions.threshold, show_default=True, help="Contact distance threshold in metres.")
+@click.option("--surface-samples", default=LabelOptions.surface_samples, show_default=True,
               help="Surface samples per instance: a count, or 'auto' for one per (6 mm)^2 of surface (>= 4096).")
-@click.option("--points", default=1024, show_default=True, help="Points per labelled partial point cloud.")
-@click.option("--depth", default="stereo", show_default=True, type=click.Choice(["stereo", "clean", "both"]),
+@click.option("--points", default=LabelOptions.points, show_default=True, help="Points per labelled partial point cloud.")
+@click.option("--depth", default=LabelOptions.depth, show_default=True, type=click.Choice(["stereo", "clean", "both"]),
               help="Which rendered depth the point clouds are back-projected from.")
 @click.option("--episodes", default=None,
               help="Episode ids, glob patterns or category:NAME, comma-separated (default: all).")
@@ -36,8 +36,8 @@ def label_contacts_cmd(dataset: str, threshold: float, surface_samples: str, poi
       contactart label-contacts data/demo --threshold 0.01 --episodes 'laptop-*'
       contactart label-contacts data/demo --surface-samples 4096
     """
-    summary = label_contacts(dataset, threshold=threshold, surface_samples=surface_samples, points=points,
-                             depth=depth, episodes=episodes)
+    options = LabelOptions(threshold=threshold, surface_samples=surface_samples, points=points, depth=depth)
+    summary = label_contacts(dataset, options, episodes=episodes)
     table = Table(title=f"label-contacts {dataset}: {summary.labelset}", show_header=False)
     table.add_row("episodes labelled", str(summary.labelled))
     table.add_row("already labelled (skipped)", str(summary.skipped))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
 import time
@@ -11,6 +12,8 @@ from pathlib import Path
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from contactart_data.conventions.labelsets import object_set_name, pointcloud_set_name
+from contactart_data.conventions.seeds import stable_seed
 from contactart_data.errors import ContactArtError
 from contactart_data.label.contact import (
     EXACT_WITHIN,
@@ -24,11 +27,6 @@ from contactart_data.label.contact import (
 from contactart_data.store import Dataset
 
 
-def labelset_name(threshold: float, surface_samples: int | str) -> str:
-    """Name of an object-level label set: its parameters, so different settings never mix."""
-    return f"object_s{surface_samples}_t{threshold * 1000:g}mm"
-
-
 def parse_samples(value: str | int) -> int | str:
     """'auto' or a positive sample count."""
     if value == "auto":
@@ -38,8 +36,44 @@ def parse_samples(value: str | int) -> int | str:
     except (TypeError, ValueError):
         count = 0
     if count < 1:
-        raise ContactArtError(f"--surface-samples must be 'auto' or a count >= 1, got {value!r}")
+        raise ContactArtError(f"surface_samples= must be 'auto' or a count >= 1, got {value!r}")
     return count
+
+
+@dataclass(frozen=True)
+class LabelOptions:
+    """Which labels to make: the contact threshold, object surface samples, and the labelled point clouds.
+
+    The CLI's defaults and the recipe's `label:` keys come from these fields."""
+
+    threshold: float = 0.005  # metres: a surface sample closer than this to the hand mesh is in contact
+    # Surface samples per instance: a count, or "auto" for one per (6 mm)^2 of surface (>= 4096). At a fixed
+    # 4096 a cabinet's samples are ~2.5 cm apart and 14% of its PhysX contacts had a labelled sample within
+    # 1 cm, 100% with auto (docs/labels.md).
+    surface_samples: int | str = "auto"
+    points: int = 1024  # points per labelled partial point cloud
+    depth: str = "stereo"  # stereo | clean | both: the rendered depth the point clouds come from
+
+    def check(self) -> LabelOptions:
+        """Raise ContactArtError naming the first bad option; return self (surface_samples parsed)."""
+        if not self.threshold > 0:
+            raise ContactArtError(f"threshold= must be > 0 m, got {self.threshold}")
+        samples = parse_samples(self.surface_samples)
+        if self.depth not in ("stereo", "clean", "both"):
+            raise ContactArtError(f"depth= must be stereo, clean or both, got {self.depth!r}")
+        if self.points < 1:
+            raise ContactArtError(f"points= must be >= 1, got {self.points}")
+        return dataclasses.replace(self, surface_samples=samples)
+
+    @property
+    def depth_kinds(self) -> list[str]:
+        """The depth kinds of the point-cloud sets."""
+        return ["stereo", "clean"] if self.depth == "both" else [self.depth]
+
+    @property
+    def object_set(self) -> str:
+        """Name of the object-level label set these options make."""
+        return object_set_name(self.threshold, self.surface_samples)
 
 
 @dataclass
@@ -56,6 +90,18 @@ class LabelSummary:
     cloud_frames: int = 0
 
 
+def surface_sample_seed(asset_id: str, schema_version: int) -> int:
+    """The seed of an instance's surface samples: it depends on the instance only, so every episode of an
+    instance shares them.
+
+    Schema 1 took the first 8 bytes of the asset id, so every `microwave-NNNN` (and every id sharing its first
+    8 characters) got the same seed: kept for schema-1 stores, so that labelling more episodes of an old store
+    matches its existing label sets. Schema 2 hashes the whole id (docs/format.md)."""
+    if schema_version < 2:
+        return int.from_bytes(asset_id.encode()[:8].ljust(8, b"\0"), "little") % (2**31)
+    return stable_seed("surface_samples", asset_id)
+
+
 def label_episode(
     ds: Dataset, episode_id: str, threshold: float, count: int | str, asset_cache: Path, model
 ) -> tuple:
@@ -67,8 +113,7 @@ def label_episode(
     requested = count
     if count == "auto":
         count = auto_sample_count(folder, meta, ep.attrs["link_names"])
-    # The samples depend on the instance only, so every episode of an instance shares them.
-    seed = int.from_bytes(asset_id.encode()[:8].ljust(8, b"\0"), "little") % (2**31)
+    seed = surface_sample_seed(asset_id, ds.attrs["schema_version"])
     points, normals, links = surface_samples(folder, meta, ep.attrs["link_names"], count, seed)
     world = posed_samples(ep["sim/link_pose"], points.astype(np.float64), links)
     verts = hand_vertices(model, ep["sim/hand_pose"], ep["sim/hand_shape"], ep["sim/hand_trans"])
@@ -95,29 +140,15 @@ def label_episode(
     return attrs, arrays
 
 
-def pointcloud_set_name(view: str, depth: str, points: int, threshold: float) -> str:
-    """Name of a point-cloud label set: view, depth kind and parameters."""
-    return f"pc_v{view}_{depth}_n{points}_t{threshold * 1000:g}mm"
-
-
-def _stable_seed(*parts: object) -> int:
-    import hashlib
-
-    return int.from_bytes(hashlib.sha256("/".join(map(str, parts)).encode()).digest()[:4], "little") & 0x7FFFFFFF
-
-
 def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_points: int, threshold: float,
                model) -> tuple[dict, dict]:
     """Labelled point clouds of every frame of one view: (attrs, arrays) of its label set."""
-    import torch
-
-    from contactart_data.hand import HandLayer
+    from contactart_data.hand import rest_wrist
     from contactart_data.label.pointcloud import frame_ground_truth, label_frame
 
     ep = ds.episode(episode_id)
     vattrs = ep.view_attrs(view)
-    names = {n for n, _ in ep.group[f"views/{view}"].arrays()}
-    if depth_kind == "stereo" and "stereo_depth" not in names:
+    if depth_kind == "stereo" and "stereo_depth" not in ep.view_arrays(view):
         raise ContactArtError(
             f"episode {episode_id} view {view} has no stereo_depth: render with --stereo d415, or use --depth clean"
         )
@@ -131,11 +162,8 @@ def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_point
     pose, shape, trans = ep["sim/hand_pose"], ep["sim/hand_shape"], ep["sim/hand_trans"]
     keypoints = ep["sim/hand_keypoints"]
     verts = hand_vertices(model, pose, shape, trans)
-    with torch.no_grad():
-        rest = HandLayer(model, dtype=torch.float64)(torch.zeros(1, 48, dtype=torch.float64),
-                                                      torch.as_tensor(shape[None].astype(np.float64)))
-    rest_wrist = rest.joints[0, 0].numpy()
-    seed = _stable_seed(episode_id, view, depth_kind, n_points)
+    wrist = rest_wrist(model, shape)
+    seed = stable_seed(episode_id, view, depth_kind, n_points)
     rng = np.random.default_rng(seed)
     frames = []
     for t in range(int(ep.attrs["n_frames"])):
@@ -144,7 +172,7 @@ def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_point
                             hand_faces=np.asarray(model.f), n_points=n_points, threshold=threshold, rng=rng)
         gt = frame_ground_truth(extrinsics=E, link_pose_t=link_pose[t], meta=meta, link_names=links,
                                 qpos_t=qpos[t], hand_pose_t=pose[t], hand_trans_t=trans[t],
-                                hand_keypoints_t=keypoints[t], rest_wrist=rest_wrist)
+                                hand_keypoints_t=keypoints[t], rest_wrist=wrist)
         frames.append({**cloud, **gt})
     arrays = {k: np.stack([f[k] for f in frames]) for k in frames[0] if k != "part_valid"}
     arrays["part_valid"] = frames[0]["part_valid"]
@@ -164,38 +192,24 @@ def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_point
 
 def label_contacts(
     path: str | os.PathLike,
+    options: LabelOptions | None = None,
     *,
-    threshold: float = 0.005,
-    surface_samples: int | str = "auto",
-    points: int = 1024,
-    depth: str = "stereo",
     episodes: str | None = None,
     progress: bool = True,
 ) -> LabelSummary:
     """Object-level contact maps for every episode, and labelled point clouds for every rendered view;
     skips what is already labelled."""
-    from contactart_data.hand import hand_model_identity, load_hand_model
+    from contactart_data.hand import load_hand_model_for
 
-    if not threshold > 0:
-        raise ContactArtError(f"--threshold must be > 0 m, got {threshold}")
-    surface_samples = parse_samples(surface_samples)
-    if depth not in ("stereo", "clean", "both"):
-        raise ContactArtError(f"--depth must be stereo, clean or both, got {depth!r}")
-    if points < 1:
-        raise ContactArtError(f"--points must be >= 1, got {points}")
-    depth_kinds = ["stereo", "clean"] if depth == "both" else [depth]
+    o = (options or LabelOptions()).check()
+    threshold, surface_samples, points = o.threshold, o.surface_samples, o.points
     ds = Dataset.open(path)
-    name = labelset_name(threshold, surface_samples)
+    name = o.object_set
     summary = LabelSummary(name)
     ids = ds.select_episodes(episodes)
     if not ids:
         raise ContactArtError(f"{path} has no episodes: run `contactart record {path} --category ...` first")
-    model = load_hand_model()
-    if ds.hand_model and ds.hand_model.get("sha256") != hand_model_identity(model)["sha256"]:
-        raise ContactArtError(
-            f"{path} was recorded with hand model {ds.hand_model['name']} ({ds.hand_model['sha256'][:12]}), "
-            f"but {hand_model_identity(model)['name']} is active: set --mano-dir / CONTACTART_MANO_DIR to match"
-        )
+    model = load_hand_model_for(ds.hand_model, where=str(path))
     todo = [e for e in ids if name not in ds.episode(e).label_sets()]
     summary.skipped = len(ids) - len(todo)
     cloud_todo = []
@@ -203,7 +217,7 @@ def label_contacts(
         ep = ds.episode(eid)
         present = set(ep.label_sets())
         for view in ep.view_ids():
-            for kind in depth_kinds:
+            for kind in o.depth_kinds:
                 set_name = pointcloud_set_name(view, kind, points, threshold)
                 if set_name not in present:
                     cloud_todo.append((eid, view, kind, set_name))

@@ -213,6 +213,8 @@ class _StoreDataset(torch.utils.data.Dataset):
         s["intrinsics"] = e.intrinsics[view].astype(np.float32)
         s["extrinsics"] = e.extrinsics[view].astype(np.float32)
         s["up"] = e.extrinsics[view][:3, 2].astype(np.float32)  # world +z in the camera frame
+        # For transforms that pose the hand (RotateUp needs its rest wrist); "_" keys never reach the tensors.
+        s["_hand_model"] = self.index.hand_model
         return s
 
     def _identity(self, k: int, view: str, t: int, idx: int) -> dict[str, Any]:

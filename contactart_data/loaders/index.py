@@ -3,7 +3,6 @@ the calling process (a spawn subprocess does the reading), so that forked DataLo
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -12,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from contactart_data.conventions.labelsets import parse_set_name, pointcloud_set_name
+from contactart_data.conventions.seeds import stable_unit
 from contactart_data.errors import ContactArtError
 
 SPLITS = ("train", "val", "test")
@@ -34,15 +35,9 @@ def icechunk_runtime_live() -> bool:
     return False
 
 
-def split_unit(split_seed: int, asset_id: str) -> float:
-    """A stable number in [0, 1) for an instance: sha256 of '<split_seed>/<asset_id>' (the same on every machine)."""
-    digest = hashlib.sha256(f"{int(split_seed)}/{asset_id}".encode()).digest()
-    return int.from_bytes(digest[:8], "little") / 2.0**64
-
-
 def split_of(split_seed: int, asset_id: str, fractions: tuple[float, float, float] = DEFAULT_FRACTIONS) -> str:
     """train, val or test for one instance; depends only on (seed, asset id), so appending never moves one."""
-    u = split_unit(split_seed, asset_id)
+    u = stable_unit(int(split_seed), asset_id)
     total = float(sum(fractions))
     edges = np.cumsum(np.asarray(fractions, dtype=np.float64) / total)
     for name, edge in zip(SPLITS, edges, strict=True):
@@ -99,12 +94,12 @@ class StoreIndex:
     categories: list[str]
     episodes: list[EpisodeIndex]
     label_sets: dict[tuple[int, str], str]  # (episode index, view) -> label set name
+    hand_model: dict | None = None  # identity of the store's hand model (`Dataset.hand_model`)
 
 
 def set_name(depth: str, points: int, threshold: float, view: str) -> str:
-    """`contactart_data.label.stage.pointcloud_set_name` (same formula, checked by the tests), without importing
-    the label stage (2.5 s of imports)."""
-    return f"pc_v{view}_{depth}_n{points}_t{threshold * 1000:g}mm"
+    """The point-cloud label set of `view` (argument order for `functools.partial` over a dataset's settings)."""
+    return pointcloud_set_name(view, depth, points, threshold)
 
 
 def build_index(path: str, version: str | None, set_name_of: Any, need_labels: bool = True) -> StoreIndex:
@@ -139,22 +134,21 @@ def build_index(path: str, version: str | None, set_name_of: Any, need_labels: b
             va = ep.view_attrs(v)
             e.intrinsics[v] = np.asarray(va["intrinsics"], dtype=np.float64)
             e.extrinsics[v] = np.asarray(va["extrinsics"], dtype=np.float64)
-            e.image_keys[v] = sorted(n for n, _ in ep.group[f"views/{v}"].arrays())
+            e.image_keys[v] = ep.view_arrays(v)
             name = set_name_of(v)
             if need_labels and name not in present:
                 raise _missing_labels(path, eid, name)
             sets[(k, v)] = name
         episodes.append(e)
     return StoreIndex(str(path), ds.snapshot_id, ds.ref, int(ds.attrs.get("split_seed", 0)), ds.categories,
-                      episodes, sets)
+                      episodes, sets, dict(ds.hand_model) if ds.hand_model else None)
 
 
 def _missing_labels(path: str, eid: str, name: str) -> ContactArtError:
-    # pc_v<view>_<depth>_n<points>_t<thr>mm
-    _, _, depth, points, thr = name.split("_", 4)
+    wanted = parse_set_name(name)
     return ContactArtError(
         f"episode {eid} of {path} has no point-cloud label set {name}: run `contactart label-contacts {path} "
-        f"--points {points[1:]} --depth {depth} --threshold {float(thr[1:-2]) / 1000:g}`"
+        f"--points {wanted.points} --depth {wanted.depth} --threshold {wanted.threshold:g}`"
     )
 
 

@@ -7,48 +7,29 @@ augmentation in every worker layout.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
+from contactart_data.conventions.frames import axis_angle_to_matrix
+from contactart_data.errors import ContactArtError
+from contactart_data.hand.rotations import axis_angle_to_matrix_np, matrix_to_axis_angle_np
+
 Sample = dict[str, Any]
 
 
-def _axis_angle_to_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
-    axis = axis / np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+def rest_wrist(sample: Sample) -> np.ndarray:
+    """The rest wrist J0 [3] of the sample's hand shape, posed with the hand model its dataset was recorded with
+    (`_hand_model`, set by the contactart datasets): the centre MANO's global rotation turns about."""
+    from contactart_data.hand import load_hand_model_for
+    from contactart_data.hand import rest_wrist as model_rest_wrist
 
-
-def _rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(v))
-    return np.eye(3) if angle < 1e-12 else _axis_angle_to_matrix(v, angle)
-
-
-def _matrix_to_rotvec(m: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(m).as_rotvec()
-
-
-@functools.lru_cache(maxsize=256)
-def _rest_wrist_cached(shape_bytes: bytes) -> tuple[float, float, float]:
-    import torch
-
-    from contactart_data.hand import HandLayer, load_hand_model
-
-    shape = np.frombuffer(shape_bytes, dtype=np.float32).astype(np.float64)
-    with torch.no_grad():
-        out = HandLayer(load_hand_model(), dtype=torch.float64)(torch.zeros(1, 48, dtype=torch.float64),
-                                                                torch.as_tensor(shape[None]))
-    return tuple(float(x) for x in out.joints[0, 0])
-
-
-def rest_wrist(hand_shape: np.ndarray) -> np.ndarray:
-    """The MANO wrist joint J0 at zero pose for a shape (the centre MANO's global rotation turns about)."""
-    return np.asarray(_rest_wrist_cached(np.asarray(hand_shape, np.float32).tobytes()), dtype=np.float64)
+    if "_hand_model" not in sample:
+        raise ContactArtError("this transform needs the sample's hand model (key _hand_model, set by the "
+                              "contactart datasets); apply it through PointCloudDataset(transform=...)")
+    model = load_hand_model_for(sample["_hand_model"], where="this sample's dataset")
+    return model_rest_wrist(model, sample["hand_shape"])
 
 
 class Compose:
@@ -108,7 +89,7 @@ class RotateUp:
     def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
         """Rotate points and GT consistently."""
         angle = rng.uniform(-self.max_angle, self.max_angle)
-        R = _axis_angle_to_matrix(np.asarray(sample["up"], np.float64), angle)
+        R = axis_angle_to_matrix(sample["up"], angle)
         c = sample["points"].astype(np.float64).mean(0)
 
         def move(p: np.ndarray) -> np.ndarray:
@@ -120,9 +101,9 @@ class RotateUp:
         sample["boxes"] = move(sample["boxes"])
         sample["hand_joints"] = move(sample["hand_joints"])
         # MANO: x = Rg (v - J0) + J0 + t, so rotating x gives Rg' = R Rg and t' = R (J0 + t - c) + c - J0.
-        j0 = rest_wrist(sample["hand_shape"])
+        j0 = rest_wrist(sample)
         pose = sample["hand_pose"].astype(np.float64).copy()
-        pose[:3] = _matrix_to_rotvec(R @ _rotvec_to_matrix(pose[:3]))
+        pose[:3] = matrix_to_axis_angle_np(R @ axis_angle_to_matrix_np(pose[:3]))
         sample["hand_pose"] = pose.astype(np.float32)
         sample["hand_trans"] = (R @ (j0 + sample["hand_trans"] - c) + c - j0).astype(np.float32)
         return sample

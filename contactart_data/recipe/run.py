@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import os
 import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import jsonschema
 import yaml
@@ -19,6 +20,9 @@ from contactart_data.store.schema import load_json_schema
 
 class RecipeError(ContactArtError):
     """A recipe file is missing, malformed or breaks the recipe schema."""
+
+
+T = TypeVar("T")
 
 
 def _set_dotted(recipe: dict, assignment: str) -> None:
@@ -65,6 +69,21 @@ def load_recipe(path: str | os.PathLike, overrides: list[str] = ()) -> dict[str,
     return recipe
 
 
+def stage_options(cls: type[T], section: dict[str, Any], stage: str, **fixed: Any) -> T:
+    """A stage's options dataclass from its recipe section: the section's keys are the dataclass's fields (the
+    recipe schema lists the same names; a test keeps them equal), so every default lives in the dataclass."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(section) - names)
+    if unknown:
+        raise RecipeError(f"unknown key {stage}.{unknown[0]} (known: {', '.join(sorted(names - set(fixed)))})")
+    values = {**section, **fixed}
+    for f in dataclasses.fields(cls):  # YAML's `fps: 5` is an int; the field (and what is stored) is a float
+        v = values.get(f.name)
+        if isinstance(f.default, float) and isinstance(v, int) and not isinstance(v, bool):
+            values[f.name] = float(v)
+    return cls(**values).check()
+
+
 @dataclass
 class RunSummary:
     """What `run` did, stage by stage."""
@@ -103,9 +122,10 @@ def run_recipe(recipe: dict[str, Any], out: str | None = None, progress: bool = 
         return result
 
     # assets + record
-    from contactart_data.record.stage import record_dataset
+    from contactart_data.record.stage import RecordOptions, record_dataset
 
-    rec = recipe.get("record") or {}
+    # The top-level seed is the dataset seed the record stage derives instances and episodes from.
+    rec_options = stage_options(RecordOptions, recipe.get("record") or {}, "record", seed=seed)
     instances = assets.get("instances", 1)
     indices = list(range(instances)) if isinstance(instances, int) else list(instances)
     imported = None
@@ -113,36 +133,30 @@ def run_recipe(recipe: dict[str, Any], out: str | None = None, progress: bool = 
         imported = Path(f"{path}.assets")
         timed("assets", lambda: _import_partnet(assets["partnet"], imported))
     for category in assets["categories"]:
-        common = dict(
-            episodes_per_instance=int(rec.get("episodes_per_instance", 1)), operator=rec.get("operator", "scripted"),
-            input_path=rec.get("input"), seed=seed, fps=float(rec.get("fps", 15.0)),
-            sim_hz=float(rec.get("sim_hz", 240.0)), workers=int(rec.get("workers", 1)),
-            keep_failed=bool(rec.get("keep_failed", False)), max_attempts=int(rec.get("max_attempts", 3)),
-            progress=progress,
-        )
         if indices:
-            result = timed("record", lambda c=category, kw=common: record_dataset(path, c, instances=indices, **kw))
+            result = timed("record", lambda c=category: record_dataset(path, c, rec_options, instances=indices,
+                                                                       progress=progress))
             summary.rejected.update(result.reasons if result.rejected else {})
         if imported is not None and _has_category(imported, category):
-            result = timed("record", lambda c=category, kw=common: record_dataset(
-                path, c, assets_dir=str(imported), **kw))
+            result = timed("record", lambda c=category: record_dataset(path, c, rec_options,
+                                                                       assets_dir=str(imported), progress=progress))
             summary.rejected.update(result.reasons if result.rejected else {})
     # render
-    render = recipe.get("render")
-    if render:
-        from contactart_data.render.stage import RenderOptions, render_dataset
+    from contactart_data.render.stage import RenderOptions, render_dataset
 
-        options = RenderOptions(**{k: v for k, v in render.items()})
-        timed("render", lambda: render_dataset(path, options, progress=progress))
+    render = recipe.get("render")
+    render_options = stage_options(RenderOptions, render, "render") if render else None
+    if render_options is not None:
+        timed("render", lambda: render_dataset(path, render_options, progress=progress))
     # label
     label = recipe.get("label")
     if label is not None:
-        from contactart_data.label import label_contacts
+        from contactart_data.label import LabelOptions, label_contacts
 
-        timed("label", lambda: label_contacts(
-            path, threshold=float(label.get("threshold", 0.005)), surface_samples=label.get("surface_samples", "auto"),
-            points=int(label.get("points", 1024)), depth=label.get("depth", "stereo") if render and
-            render.get("stereo", "d415") != "none" else "clean", progress=progress))
+        label_options = stage_options(LabelOptions, label, "label")
+        if render_options is None or render_options.stereo == "none":
+            label_options = dataclasses.replace(label_options, depth="clean")  # no stereo depth to label
+        timed("label", lambda: label_contacts(path, label_options, progress=progress))
     # tag
     ds = Dataset.open(path)
     tag = recipe.get("tag")

@@ -6,25 +6,31 @@ import click
 from rich.console import Console
 from rich.table import Table
 
-from contactart_data.record.stage import OPERATORS, parse_indices, record_dataset
-from contactart_data.store import CATEGORIES
+from contactart_data.conventions.categories import CATEGORIES
+from contactart_data.record.stage import OPERATORS, RecordOptions, parse_indices, record_dataset
+
+_D = RecordOptions()  # the defaults
 
 
 @click.command("record")
 @click.argument("dataset", type=click.Path())
 @click.option("--category", required=True, type=click.Choice(CATEGORIES), help="Object category to record.")
 @click.option("--instances", default="0-7", show_default=True, help="Procedural instance indices: 0-7 or 0,2,5.")
-@click.option("--episodes-per-instance", default=4, show_default=True, type=click.IntRange(min=1))
-@click.option("--operator", default="scripted", show_default=True, type=click.Choice(OPERATORS))
-@click.option("--input", "input_path", default=None, help="Trajectory (.npz/.json) or video file for the operator.")
+@click.option("--episodes-per-instance", default=_D.episodes_per_instance, show_default=True,
+              type=click.IntRange(min=1))
+@click.option("--operator", default=_D.operator, show_default=True, type=click.Choice(OPERATORS))
+@click.option("--input", "input_path", default=_D.input,
+              help="Trajectory (.npz/.json) or video file (or camera index) for the operator.")
 @click.option("--assets", "assets_dir", default=None, type=click.Path(),
               help="Record on these asset folders (imported or generated) instead of procedural instances.")
-@click.option("--seed", default=0, show_default=True, help="Dataset seed: instances and episodes derive from it.")
-@click.option("--fps", default=15.0, show_default=True, help="Recording rate (frames per second).")
-@click.option("--sim-hz", default=240.0, show_default=True, help="Physics rate (steps per second).")
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1), help="Worker processes.")
-@click.option("--keep-failed", is_flag=True, help="Store episodes that fail QA (flagged) instead of rejecting them.")
-@click.option("--max-attempts", default=3, show_default=True, type=click.IntRange(min=1),
+@click.option("--seed", default=_D.seed, show_default=True, help="Dataset seed: instances and episodes derive from it.")
+@click.option("--fps", default=_D.fps, show_default=True, help="Recording rate (frames per second).")
+@click.option("--sim-hz", default=_D.sim_hz, show_default=True, help="Physics rate (steps per second).")
+@click.option("--workers", default=_D.workers, show_default=True, type=click.IntRange(min=1),
+              help="Worker processes.")
+@click.option("--keep-failed", is_flag=True, default=_D.keep_failed,
+              help="Store episodes that fail QA (flagged) instead of rejecting them.")
+@click.option("--max-attempts", default=_D.max_attempts, show_default=True, type=click.IntRange(min=1),
               help="Tries per episode (next seed each time) before it counts as rejected.")
 def record(dataset, category, instances, episodes_per_instance, operator, input_path, assets_dir, seed, fps,
            sim_hz, workers, keep_failed, max_attempts) -> None:
@@ -40,11 +46,11 @@ def record(dataset, category, instances, episodes_per_instance, operator, input_
     """
     if input_path is not None and input_path.isdigit() and operator == "video":
         input_path = int(input_path)  # a camera index for live capture
-    summary = record_dataset(
-        dataset, category, instances=parse_indices(instances), episodes_per_instance=episodes_per_instance,
-        operator=operator, input_path=input_path, seed=seed, fps=fps, sim_hz=sim_hz, workers=workers,
-        assets_dir=assets_dir, keep_failed=keep_failed, max_attempts=max_attempts,
+    options = RecordOptions(
+        episodes_per_instance=episodes_per_instance, operator=operator, input=input_path, seed=seed, fps=fps,
+        sim_hz=sim_hz, workers=workers, keep_failed=keep_failed, max_attempts=max_attempts,
     )
+    summary = record_dataset(dataset, category, options, instances=parse_indices(instances), assets_dir=assets_dir)
     table = Table(title=f"record {category} -> {dataset}", show_header=False)
     table.add_row("episodes planned", str(summary.planned))
     table.add_row("already present (skipped)", str(summary.skipped))

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from contactart_data.conventions.frames import axis_angle_to_matrix
 from contactart_data.hand.limits import JOINT_LIMITS
 from contactart_data.hand.rotations import matrix_to_axis_angle_np
 
@@ -22,14 +23,6 @@ def min_jerk(s: np.ndarray | float) -> np.ndarray | float:
     return s**3 * (10 - 15 * s + 6 * s**2)
 
 
-def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
-    """3x3 rotation by `angle` about unit `axis` (Rodrigues)."""
-    axis = np.asarray(axis, dtype=np.float64)
-    axis = axis / np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
-
-
 def part_motion(joint: dict, q: float) -> np.ndarray:
     """4x4 world transform that moves the part from rest to joint value q (canonical frame = world)."""
     out = np.eye(4)
@@ -39,7 +32,7 @@ def part_motion(joint: dict, q: float) -> np.ndarray:
         out[:3, 3] = axis * (q - rest)
     else:
         origin = np.asarray(joint["origin"], dtype=np.float64)
-        rot = rotation_about(axis, q - rest)
+        rot = axis_angle_to_matrix(axis, q - rest)
         out[:3, :3] = rot
         out[:3, 3] = origin - rot @ origin
     return out

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import multiprocessing as mp
 import os
 import tempfile
@@ -14,18 +13,14 @@ from pathlib import Path
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from contactart_data.conventions.categories import check_category
+from contactart_data.conventions.seeds import stable_seed
 from contactart_data.errors import ContactArtError
 from contactart_data.record.episode import RecordedEpisode, record_episode
 from contactart_data.record.trajectory import Trajectory, load_trajectory
 from contactart_data.store import Dataset
 
 OPERATORS = ("scripted", "trajectory", "video")
-
-
-def derive_seed(*parts: object) -> int:
-    """A stable 31-bit seed from any parts (dataset seed, category, index...), the same on every machine."""
-    digest = hashlib.sha256("/".join(str(p) for p in parts).encode()).digest()
-    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
 
 
 def parse_indices(text: str) -> list[int]:
@@ -49,6 +44,42 @@ def parse_indices(text: str) -> list[int]:
 
 
 @dataclass(frozen=True)
+class RecordOptions:
+    """How to record: the operator and its input, episodes per instance, rates, QA retries, seed and workers.
+
+    The CLI's defaults and the recipe's `record:` keys come from these fields (the recipe's `seed` is its
+    top-level dataset seed)."""
+
+    episodes_per_instance: int = 4
+    operator: str = "scripted"  # scripted | trajectory | video
+    input: str | int | None = None  # trajectory file (.npz/.json), or video file / camera index
+    seed: int = 0  # dataset seed: instances and episodes derive from it
+    fps: float = 15.0  # recorded frames per second
+    sim_hz: float = 240.0  # physics steps per second
+    workers: int = 1  # worker processes (spawn)
+    keep_failed: bool = False  # store episodes that fail QA, flagged, instead of rejecting them
+    max_attempts: int = 3  # tries per episode (next seed each time) before it counts as rejected
+
+    def check(self) -> RecordOptions:
+        """Raise ContactArtError naming the first bad option; return self."""
+        if self.operator not in OPERATORS:
+            raise ContactArtError(f"unknown operator={self.operator!r}; known: {', '.join(OPERATORS)}")
+        if self.episodes_per_instance < 1:
+            raise ContactArtError(f"episodes_per_instance= must be >= 1, got {self.episodes_per_instance}")
+        if not (self.fps > 0 and self.sim_hz >= self.fps):
+            raise ContactArtError(f"need 0 < fps= <= sim_hz=, got fps={self.fps} and sim_hz={self.sim_hz}")
+        if self.workers < 1:
+            raise ContactArtError(f"workers= must be >= 1, got {self.workers}")
+        if self.max_attempts < 1:
+            raise ContactArtError(f"max_attempts= must be >= 1, got {self.max_attempts}")
+        if self.operator == "trajectory" and self.input is None:
+            raise ContactArtError("operator='trajectory' needs input= (a .npz or .json trajectory file)")
+        if self.operator == "video" and self.input is None:
+            raise ContactArtError("operator='video' needs input= (a video file or a camera index)")
+        return self
+
+
+@dataclass(frozen=True)
 class EpisodeTask:
     """One unit of work: an episode of an asset, with its seed and operator."""
 
@@ -61,6 +92,7 @@ class EpisodeTask:
     max_attempts: int
     trajectory: Trajectory | None = None
     operator_attrs: dict | None = None
+    hand_model: dict | None = None  # the dataset's hand-model identity (None: the active model)
 
 
 @dataclass
@@ -84,27 +116,17 @@ class RecordSummary:
         return self.sim_seconds / self.wall_seconds if self.wall_seconds else 0.0
 
 
-_HAND_MODEL = None
-
-
-def _hand_model():
-    global _HAND_MODEL
-    if _HAND_MODEL is None:
-        from contactart_data.hand import load_hand_model
-
-        _HAND_MODEL = load_hand_model()
-    return _HAND_MODEL
-
-
 def run_task(task: EpisodeTask) -> tuple[RecordedEpisode, int, Counter]:
     """Record one episode, retrying with the next seed while QA fails; returns the last try and the count."""
     from contactart_data.assets import load_asset_meta
+    from contactart_data.hand import load_hand_model_for
 
     meta = load_asset_meta(task.asset_dir)
+    model = load_hand_model_for(task.hand_model)
     failures: Counter = Counter()
     for attempt in range(task.max_attempts):
         episode = record_episode(
-            Path(task.asset_dir), meta, _hand_model(), task.seed + attempt, operator=task.operator,
+            Path(task.asset_dir), meta, model, task.seed + attempt, operator=task.operator,
             trajectory=task.trajectory, fps=task.fps, sim_hz=task.sim_hz, operator_attrs=task.operator_attrs,
         )
         episode.attrs["attempt"] = attempt
@@ -129,7 +151,7 @@ def _prepare_assets(category: str, instances: list[int] | None, assets_dir: str 
             out.append((meta["id"], folder, meta, None))
         return out
     for index in instances or [0]:
-        folder = generate_instance(category, derive_seed(seed, category, "instance", index) % 100_000, work)
+        folder = generate_instance(category, stable_seed(seed, category, "instance", index) % 100_000, work)
         meta = load_asset_meta(folder)
         out.append((meta["id"], Path(folder), meta, index))
     return out
@@ -138,65 +160,51 @@ def _prepare_assets(category: str, instances: list[int] | None, assets_dir: str 
 def record_dataset(
     path: str | os.PathLike,
     category: str,
+    options: RecordOptions | None = None,
     *,
     instances: list[int] | None = None,
-    episodes_per_instance: int = 4,
-    operator: str = "scripted",
-    input_path: str | int | None = None,
-    seed: int = 0,
-    fps: float = 15.0,
-    sim_hz: float = 240.0,
-    workers: int = 1,
     assets_dir: str | None = None,
-    keep_failed: bool = False,
-    max_attempts: int = 3,
     progress: bool = True,
 ) -> RecordSummary:
-    """Record episodes of one category into the dataset at `path` (created if missing); resumes."""
-    from contactart_data.hand import hand_model_identity
-    from contactart_data.store import CATEGORIES
+    """Record episodes of one category into the dataset at `path` (created if missing); resumes.
 
-    if category not in CATEGORIES:
-        raise ContactArtError(f"unknown category {category!r}; known: {', '.join(CATEGORIES)}")
-    if operator not in OPERATORS:
-        raise ContactArtError(f"unknown operator {operator!r}; known: {', '.join(OPERATORS)}")
-    if fps <= 0 or sim_hz < fps:
-        raise ContactArtError(f"need 0 < --fps <= --sim-hz, got fps {fps} and sim-hz {sim_hz}")
+    Records on procedural `instances` (indices, default [0]) or on the asset folders under `assets_dir`."""
+    from contactart_data.hand import hand_model_identity, load_hand_model_for
+
+    o = (options or RecordOptions()).check()
+    check_category(category)
     trajectory = None
-    if operator == "trajectory":
-        if input_path is None:
-            raise ContactArtError("--operator trajectory needs --input FILE (.npz or .json)")
-        trajectory = _mano_trajectory(load_trajectory(input_path))
-    elif operator == "video":
-        if input_path is None:
-            raise ContactArtError("--operator video needs --input VIDEO (a file or a camera index)")
+    if o.operator == "trajectory":
+        trajectory = _mano_trajectory(load_trajectory(o.input))
     ds = Dataset.open(path) if Path(path).exists() else Dataset.create(path)
     if category not in ds.categories:
         raise ContactArtError(f"dataset {path} was created for {ds.categories}, not {category!r}")
-    ds.set_hand_model(hand_model_identity(_hand_model()))
+    model = load_hand_model_for(ds.hand_model, where=str(path))
+    identity = hand_model_identity(model)
+    ds.set_hand_model(identity)
     summary = RecordSummary()
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="contactart-assets-") as work:
-        assets = _prepare_assets(category, instances, assets_dir, seed, Path(work))
+        assets = _prepare_assets(category, instances, assets_dir, o.seed, Path(work))
         tasks: list[tuple[EpisodeTask, str, Path, dict]] = []
         operator_attrs = None
         for asset_id, folder, meta, _index in assets:
-            if operator == "video":
-                from contactart_data.record.video import video_trajectory
+            if o.operator == "video":
+                from contactart_data.record.video import VideoOptions, video_trajectory
 
-                trajectory, report = video_trajectory(input_path, meta, fps=fps, hand_model=_hand_model())
-                operator_attrs = {"type": "video", "input": str(input_path), **report.as_dict()}
-            for k in range(episodes_per_instance):
-                eid = f"{asset_id}-{operator}-e{k:03d}"
+                trajectory, report = video_trajectory(o.input, meta, VideoOptions(fps=o.fps), hand_model=model)
+                operator_attrs = {"type": "video", "input": str(o.input), **report.as_dict()}
+            for k in range(o.episodes_per_instance):
+                eid = f"{asset_id}-{o.operator}-e{k:03d}"
                 if ds.has_episode(eid):
                     summary.skipped += 1
                     continue
-                task = EpisodeTask(eid, str(folder), derive_seed(seed, asset_id, operator, k), operator if
-                                   operator == "scripted" else "trajectory", fps, sim_hz, max_attempts, trajectory,
-                                   operator_attrs)
+                task = EpisodeTask(eid, str(folder), stable_seed(o.seed, asset_id, o.operator, k),
+                                   o.operator if o.operator == "scripted" else "trajectory", o.fps, o.sim_hz,
+                                   o.max_attempts, trajectory, operator_attrs, identity)
                 tasks.append((task, asset_id, folder, meta))
         summary.planned = len(tasks) + summary.skipped
-        _run(ds, tasks, summary, workers, keep_failed, progress)
+        _run(ds, tasks, summary, o.workers, o.keep_failed, progress)
     summary.wall_seconds = time.perf_counter() - start
     return summary
 

@@ -24,8 +24,9 @@ import torch
 from contactart_data.conventions.keypoints import mediapipe_to_keypoints
 from contactart_data.errors import ContactArtError
 from contactart_data.hand.fit import fit_to_keypoints
-from contactart_data.hand.layer import HandLayer
-from contactart_data.hand.model import HandModel, load_hand_model
+from contactart_data.hand.layer import HandLayer, rest_hand
+from contactart_data.hand.model import HandModel
+from contactart_data.hand.resolve import load_hand_model
 from contactart_data.hand.rotations import axis_angle_to_matrix_np, matrix_to_axis_angle_np
 from contactart_data.record.trajectory import Trajectory
 
@@ -35,6 +36,105 @@ PLACE_KEYPOINTS = (0, 5, 9, 13, 17)
 
 class VideoError(ContactArtError):
     """A hand video cannot be read, or holds too little hand to teleoperate with."""
+
+
+def _number(name: str, value: object) -> float:
+    """`value` as a finite float, or a one-line VideoError naming the parameter."""
+    # bool is an int to Python, but fps=True is a mistake, not 1 fps.
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise VideoError(f"{name}= must be a number, got {value!r}")
+    if not np.isfinite(value):
+        raise VideoError(f"{name}= must be finite, got {value}")
+    return float(value)
+
+
+def _positive(name: str, value: object) -> None:
+    if not _number(name, value) > 0:
+        raise VideoError(f"{name}= must be positive, got {value}")
+
+
+def _non_negative(name: str, value: object) -> None:
+    if not _number(name, value) >= 0:
+        raise VideoError(f"{name}= must be non-negative, got {value}")
+
+
+def _integer(name: str, value: object, least: int, none: str = "") -> None:
+    """An int (not a bool) >= least; `none` says what None means where None is allowed."""
+    if value is None and none:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+        also = f" or None ({none})" if none else ""
+        raise VideoError(f"{name}= must be an integer >= {least}{also}, got {value!r}")
+
+
+def _motion_scale(value: float | tuple[float, float, float]) -> np.ndarray:
+    """motion_scale as a factor per camera axis [3] (float64), or a one-line VideoError."""
+    try:
+        scale = np.broadcast_to(np.asarray(value, dtype=np.float64), (3,)).copy()
+    except (TypeError, ValueError):
+        raise VideoError(f"motion_scale= must be one number or three (x, y, z), got {value!r}") from None
+    if not np.all(np.isfinite(scale)):
+        raise VideoError(f"motion_scale= must be finite, got {value}")
+    if np.any(scale < 0):
+        raise VideoError(f"motion_scale= must be non-negative, got {value}")
+    return scale
+
+
+@dataclass(frozen=True)
+class VideoOptions:
+    """How a hand video becomes a trajectory: record clock, camera, workspace mapping, fit and detector.
+
+    The defaults are the reference system's setting: a phone camera at 15 fps, a 60-degree horizontal view,
+    and the zero-shape hand that record_episode's physical hand uses.
+    """
+
+    fps: float = 15.0  # record clock: the video frame nearest each k / fps is used, and the result's clock
+    focal_px: float | None = None  # pinhole focal length in pixels; None: from fov_deg and the video's width
+    fov_deg: float = 60.0  # horizontal field of view in degrees, used when focal_px is None
+    motion_scale: float | tuple[float, float, float] = 1.0  # motion factor: one, or per camera axis x, y, z
+    max_frames: int | None = None  # at most this many frames; None: the whole video (give it for a camera)
+    standoff: float = 0.13  # m, the start palm's distance in front of the target along -approach
+    target_link: str | None = None  # the movable part to approach; None: record_episode's (the first)
+    fit_shape: bool = False  # also fit the hand's shape (the physical hand uses the zero shape)
+    mirror: bool | None = None  # mirror the landmarks in x; None: when the handedness is not the model's side
+    smooth_s: float = 0.07  # s, sigma of the Gaussian smoothing the camera-frame translation (0: none)
+    max_missing: float = 0.25  # the largest fraction of used frames without a hand (they are interpolated)
+    fit_iterations: int = 30  # L-BFGS iterations per frame of the sequence fit
+    fit_smooth: float = 0.1  # temporal smoothing weight of the sequence fit
+    model_path: str | os.PathLike | None = None  # MediaPipe HandLandmarker .task; None: the cached bundle
+    video_fps: float | None = None  # overrides the file's frame rate (for files without one); None: file's
+
+    def check(self) -> VideoOptions:
+        """Raise VideoError naming the first bad option by its parameter name; return self.
+
+        Only what the values alone decide: the video, the asset and the hand are checked where they are used.
+        """
+        _positive("fps", self.fps)
+        if self.focal_px is not None:
+            _positive("focal_px", self.focal_px)
+        # Outside (1, 179) degrees the pinhole focal length is degenerate (or negative): a typo, not a lens.
+        if not 1.0 < _number("fov_deg", self.fov_deg) < 179.0:
+            raise VideoError(f"fov_deg= must be in (1, 179), got {self.fov_deg}")
+        _motion_scale(self.motion_scale)
+        # One frame cannot make a trajectory (the fit and the resampling need a time span).
+        _integer("max_frames", self.max_frames, 2, none="the whole video")
+        _non_negative("standoff", self.standoff)
+        if self.target_link is not None and not isinstance(self.target_link, str):
+            raise VideoError(f"target_link= must be a link name or None, got {self.target_link!r}")
+        if not isinstance(self.fit_shape, (bool, np.bool_)):
+            raise VideoError(f"fit_shape= must be True or False, got {self.fit_shape!r}")
+        if self.mirror is not None and not isinstance(self.mirror, (bool, np.bool_)):
+            raise VideoError(f"mirror= must be True, False or None (by handedness), got {self.mirror!r}")
+        _non_negative("smooth_s", self.smooth_s)
+        if not 0.0 <= _number("max_missing", self.max_missing) <= 1.0:
+            raise VideoError(f"max_missing= must be a fraction in [0, 1], got {self.max_missing}")
+        _integer("fit_iterations", self.fit_iterations, 1)
+        _non_negative("fit_smooth", self.fit_smooth)
+        if self.model_path is not None and not isinstance(self.model_path, (str, os.PathLike)):
+            raise VideoError(f"model_path= must be a path or None (the cached one), got {self.model_path!r}")
+        if self.video_fps is not None:
+            _positive("video_fps", self.video_fps)
+        return self
 
 
 @dataclass
@@ -251,10 +351,10 @@ def focal_length(width: int, focal_px: float | None, fov_deg: float) -> float:
     """Focal length in pixels: the flag, else from the horizontal field of view."""
     if focal_px is not None:
         if not focal_px > 0:
-            raise VideoError(f"focal_px must be positive, got {focal_px}")
+            raise VideoError(f"focal_px= must be positive, got {focal_px}")
         return float(focal_px)
     if not 1.0 < fov_deg < 179.0:
-        raise VideoError(f"fov_deg must be in (1, 179), got {fov_deg}")
+        raise VideoError(f"fov_deg= must be in (1, 179), got {fov_deg}")
     return 0.5 * width / np.tan(np.radians(0.5 * fov_deg))
 
 
@@ -363,130 +463,200 @@ def _stats_mm(err: np.ndarray) -> dict:
     }
 
 
-def video_trajectory(
-    video_path: str | os.PathLike | int,
-    meta: dict,
-    *,
-    fps: float = 15.0,
-    focal_px: float | None = None,
-    fov_deg: float = 60.0,
-    motion_scale: float | tuple[float, float, float] = 1.0,
-    max_frames: int | None = None,
-    standoff: float = 0.13,
-    target_link: str | None = None,
-    hand_model: HandModel | None = None,
-    fit_shape: bool = False,
-    mirror: bool | None = None,
-    smooth_s: float = 0.07,
-    max_missing: float = 0.25,
-    fit_iterations: int = 30,
-    fit_smooth: float = 0.1,
-    model_path: str | os.PathLike | None = None,
-    video_fps: float | None = None,
-) -> tuple[Trajectory, VideoReport]:
-    """A MANO trajectory in the object frame at `fps` from a hand video (path) or a camera index, and a report.
+# --- the operator, phase by phase ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Landmarks:
+    """Phase 1's output: MediaPipe's landmarks with the gaps filled, mirrored to the hand model's side."""
 
-    motion_scale multiplies the operator's motion (one value, or one per camera axis x, y, z: e.g. (1, 1, 0.5)
-    damps monocular depth); standoff is the palm's start distance in front of the target along -approach;
-    mirror=None mirrors when MediaPipe's handedness differs from the hand model's side; fit_shape also fits the
-    hand's shape (record_episode's physical hand uses the zero shape).
+    det: Detections  # the raw detections (timestamps [N], detected [N], sizes, timings)
+    image: np.ndarray  # [N, 21, 3] normalised image landmarks, filled, x mirrored when `mirrored`
+    world: np.ndarray  # [N, 21, 3] m, camera-aligned world landmarks, filled, x negated when `mirrored`
+    handedness: str  # MediaPipe's majority label over the detected frames: "Right" or "Left"
+    mirrored: bool
+
+
+@dataclass(frozen=True)
+class _HandFit:
+    """Phase 2's output: the hand model fitted to the world landmarks, in MediaPipe's camera-aligned frame."""
+
+    pose: np.ndarray  # [N, 48] axis-angle; the global rotation (first 3) is in camera axes
+    trans: np.ndarray  # [N, 3] m
+    shape: np.ndarray  # [10] float64 (zeros unless fit_shape)
+    keypoints: np.ndarray  # [N, 21, 3] m, the fitted hand's keypoints
+    rest_wrist: np.ndarray  # [3] m, rest J0 of `shape`: the centre the global rotation turns about
+    rest_palm: np.ndarray  # [3] m, rest centre of the PLACE_KEYPOINTS of `shape`
+    raw_err: np.ndarray  # [D, 21] m, |fitted - landmark| on the D detected frames
+    rigid_err: np.ndarray  # [D, 21] m, the same after a per-frame rigid alignment
+    seconds: float
+
+
+@dataclass(frozen=True)
+class _Placement:
+    """Phase 3's output: the hand placed in the camera's frame."""
+
+    focal: float  # px
+    rot_cam: np.ndarray  # [N, 3, 3] the hand's global rotation in camera axes
+    palm_cam: np.ndarray  # [N, 3] m, palm centre in the camera frame (x right, y down, z away), smoothed
+    reprojection_px: float  # px, mean error of the placed palm keypoints (unsmoothed), detected frames
+
+
+@dataclass(frozen=True)
+class _Mapped:
+    """Phase 4's output: MANO parameters in the object frame, per used frame."""
+
+    pose: np.ndarray  # [N, 48] axis-angle, global rotation in object axes, unwrapped over time
+    trans: np.ndarray  # [N, 3] m
+    scale: np.ndarray  # [3] the motion scale per camera axis
+    palm_angle_deg: float  # angle between the start palm's normal and the approach direction
+
+
+def _detect(source: str | os.PathLike | int, options: VideoOptions, side: str) -> _Landmarks:
+    """1. Detect the hand in the frames at `options.fps`, fill the frames without one, mirror to `side`.
+
+    A VideoError when fewer than 2 frames are read, or too few of them (max_missing) show a hand.
     """
-    t_start = time.perf_counter()
-    if not isinstance(video_path, int):
-        _open_capture(video_path).release()  # a missing or unreadable file fails first, in one line
-    model = hand_model if hand_model is not None else load_hand_model()
-    part = _target_part(meta, target_link)
-    scale = np.broadcast_to(np.asarray(motion_scale, dtype=np.float64), (3,)).copy()
-    if not np.all(np.isfinite(scale)) or np.any(scale < 0):
-        raise VideoError(f"motion_scale must be non-negative, got {motion_scale}")
-    if not fps > 0:
-        raise VideoError(f"fps must be positive, got {fps}")
-
-    det = detect_hands(video_path, fps=fps, max_frames=max_frames, model_path=model_path, video_fps=video_fps)
+    det = detect_hands(
+        source,
+        fps=options.fps,
+        max_frames=options.max_frames,
+        model_path=options.model_path,
+        video_fps=options.video_fps,
+    )
     n, found = len(det.timestamps), int(det.detected.sum())
-    source = str(video_path)
     if n < 2:
         raise VideoError(f"{source}: needs at least 2 frames, got {n}")
     missing = 1.0 - found / n
-    if found < 2 or missing > max_missing:
+    if found < 2 or missing > options.max_missing:
         raise VideoError(
             f"{source}: a hand was found in {found} of {n} frames ({missing:.0%} missing, at most "
-            f"{max_missing:.0%} allowed); show one hand clearly to the camera"
+            f"{options.max_missing:.0%} allowed); show one hand clearly to the camera"
         )
-    t = det.timestamps
-    image = fill_missing(det.image, det.detected, t)
-    world = fill_missing(det.world, det.detected, t)
+    image = fill_missing(det.image, det.detected, det.timestamps)
+    world = fill_missing(det.world, det.detected, det.timestamps)
     labels = [h for h in det.handedness if h]
     handedness = max(set(labels), key=labels.count)
+    mirror = options.mirror
     if mirror is None:
         # A left hand drives a right-handed model as its mirror image (and vice versa).
-        mirror = handedness.lower() != model.side
+        mirror = handedness.lower() != side
     if mirror:
         image[..., 0] = 1.0 - image[..., 0]
         world[..., 0] = -world[..., 0]
+    return _Landmarks(det, image, world, handedness, bool(mirror))
 
-    # 2. Fit, in MediaPipe's world frame (camera-aligned), so the global rotation is the camera-frame one.
+
+def _fit(marks: _Landmarks, model: HandModel, options: VideoOptions) -> _HandFit:
+    """2. Fit the hand model to the world landmarks [N, 21, 3] as one sequence, and measure the fit.
+
+    The fit runs in MediaPipe's world frame (camera-aligned), so its global rotation is the camera-frame one.
+    """
     t_fit = time.perf_counter()
     layer = HandLayer(model, dtype=torch.float64)
     fit = fit_to_keypoints(
-        world,
-        shape=None if fit_shape else np.zeros(10),
+        marks.world,
+        shape=None if options.fit_shape else np.zeros(10),
         layer=layer,
-        max_iter=fit_iterations,
-        w_smooth=fit_smooth,
+        max_iter=options.fit_iterations,
+        w_smooth=options.fit_smooth,
     )
     shape = np.asarray(fit.shape, dtype=np.float64)
+    n = len(fit.pose)
     with torch.no_grad():
         out = layer(
             torch.tensor(fit.pose), torch.tensor(np.tile(shape, (n, 1))), torch.tensor(fit.trans),
             return_vertices=False,
         )  # fmt: skip
-        rest = layer(
-            torch.zeros(1, 48, dtype=torch.float64), torch.tensor(shape[None]), return_vertices=False
-        )
+    # The project's one rest pose (full-mesh float64 path), so the palm centre placed here is the one the
+    # label stage and the loaders compute from the same shape.
+    rest_joints, rest_keypoints = rest_hand(model, shape)
     fitted = out.keypoints.numpy()
-    fit_seconds = time.perf_counter() - t_fit
-    good = det.detected
-    raw_err = np.linalg.norm(fitted[good] - world[good], axis=-1)
-    rigid_err = _rigid_error(fitted[good], world[good])
-
-    # 3. Place: the fitted hand has a constant metric size, so its palm's apparent size gives the depth.
-    focal = focal_length(det.width, focal_px, fov_deg)
-    palm = list(PLACE_KEYPOINTS)
-    offset = place_in_camera(fitted[:, palm], image[:, palm, :2], det.width, det.height, focal)
-    reproj = _reprojection_px(
-        fitted[good][:, palm] + offset[good, None], image[good][:, palm, :2], det, focal
+    seconds = time.perf_counter() - t_fit
+    good = marks.det.detected
+    return _HandFit(
+        pose=fit.pose,
+        trans=fit.trans,
+        shape=shape,
+        keypoints=fitted,
+        rest_wrist=rest_joints[0],
+        rest_palm=rest_keypoints[list(PLACE_KEYPOINTS)].mean(0),
+        raw_err=np.linalg.norm(fitted[good] - marks.world[good], axis=-1),
+        rigid_err=_rigid_error(fitted[good], marks.world[good]),
+        seconds=seconds,
     )
-    offset = _smooth(offset, smooth_s * fps)
-    rot_cam = axis_angle_to_matrix_np(fit.pose[:, :3])
-    rest_joints = rest.joints[0].numpy()
-    rest_palm = rest.keypoints[0].numpy()[palm].mean(0)
-    j0 = rest_joints[0]
-    palm_cam = np.einsum("nij,j->ni", rot_cam, rest_palm - j0) + j0 + fit.trans + offset
 
-    # 4. Map: start palm to `standoff` in front of the target, then the operator's motion, scaled.
+
+def _place(marks: _Landmarks, fit: _HandFit, options: VideoOptions) -> _Placement:
+    """3. Place the fitted hand in the camera frame: palm centre [N, 3] and global rotation [N, 3, 3].
+
+    The fitted hand has a constant metric size, so its palm's apparent size in the image gives the depth.
+    """
+    det = marks.det
+    focal = focal_length(det.width, options.focal_px, options.fov_deg)
+    palm = list(PLACE_KEYPOINTS)
+    good = det.detected
+    offset = place_in_camera(fit.keypoints[:, palm], marks.image[:, palm, :2], det.width, det.height, focal)
+    reproj = _reprojection_px(
+        fit.keypoints[good][:, palm] + offset[good, None], marks.image[good][:, palm, :2], det, focal
+    )
+    offset = _smooth(offset, options.smooth_s * options.fps)
+    rot_cam = axis_angle_to_matrix_np(fit.pose[:, :3])
+    j0 = fit.rest_wrist
+    palm_cam = np.einsum("nij,j->ni", rot_cam, fit.rest_palm - j0) + j0 + fit.trans + offset
+    return _Placement(focal, rot_cam, palm_cam, reproj)
+
+
+def _map_to_object(placed: _Placement, fit: _HandFit, part: dict, options: VideoOptions) -> _Mapped:
+    """4. Map camera-frame motion to the object frame: pose [N, 48] and translation [N, 3].
+
+    The start palm goes `standoff` in front of the part's interaction target, then the operator's motion
+    follows, scaled per camera axis by `motion_scale`.
+    """
+    scale = _motion_scale(options.motion_scale)
     approach = np.asarray(part["interaction_target"]["approach"], dtype=np.float64)
     approach /= np.linalg.norm(approach)
     cam_to_obj = camera_to_object(approach)
-    goal = np.asarray(part["interaction_target"]["center"], dtype=np.float64) - standoff * approach
+    goal = np.asarray(part["interaction_target"]["center"], dtype=np.float64) - options.standoff * approach
+    palm_cam = placed.palm_cam
     palm_obj = goal + ((palm_cam - palm_cam[0]) * scale) @ cam_to_obj.T
-    rot_obj = cam_to_obj @ rot_cam
-    trans_obj = palm_obj - np.einsum("nij,j->ni", rot_obj, rest_palm - j0) - j0
+    rot_obj = cam_to_obj @ placed.rot_cam
+    j0 = fit.rest_wrist
+    trans_obj = palm_obj - np.einsum("nij,j->ni", rot_obj, fit.rest_palm - j0) - j0
     pose = fit.pose.copy()
     pose[:, :3] = _unwrap_rotvec(matrix_to_axis_angle_np(rot_obj))
     # Palm normal at the start: the model frame's -y (MANO right and left, and the stand-in).
     normal = rot_obj[0] @ np.array([0.0, -1.0, 0.0])
     palm_angle = float(np.degrees(np.arccos(np.clip(normal @ approach, -1.0, 1.0))))
+    return _Mapped(pose, trans_obj, scale, palm_angle)
 
-    # 5. Resample onto the record clock k / fps from the first used frame.
-    raw = Trajectory(t - t[0], pose, trans_obj, shape.astype(np.float32), None, "object")
+
+def _resample(t: np.ndarray, mapped: _Mapped, shape: np.ndarray, fps: float) -> Trajectory:
+    """5. Resample the per-frame parameters (video times t [N]) onto the record clock k / fps from t[0].
+
+    The result is float32, as record_episode stores it: pose [T, 48], trans [T, 3], shape [10].
+    """
+    raw = Trajectory(t - t[0], mapped.pose, mapped.trans, shape.astype(np.float32), None, "object")
     grid = np.arange(int(np.floor(raw.timestamps[-1] * fps + 1e-6)) + 1) / fps
     traj = raw.sample(grid)
-    traj = Trajectory(grid, traj.hand_pose.astype(np.float32), traj.hand_trans.astype(np.float32),
+    return Trajectory(grid, traj.hand_pose.astype(np.float32), traj.hand_trans.astype(np.float32),
                       shape.astype(np.float32), None, "object")  # fmt: skip
-    depth = palm_cam[:, 2]
+
+
+def _report(
+    source: str,
+    marks: _Landmarks,
+    fit: _HandFit,
+    placed: _Placement,
+    mapped: _Mapped,
+    part: dict,
+    options: VideoOptions,
+    t_start: float,
+) -> VideoReport:
+    """6. Report what the phases measured, rounded for the episode's attributes (t_start: at entry)."""
+    det = marks.det
+    n, found = len(det.timestamps), int(det.detected.sum())
+    depth = placed.palm_cam[:, 2]
     total = time.perf_counter() - t_start
-    report = VideoReport(
+    return VideoReport(
         source=source,
         video_fps=det.video_fps,
         width=det.width,
@@ -496,25 +666,57 @@ def video_trajectory(
         detected=found,
         detection_rate=round(found / n, 4),
         interpolated_frames=[int(i) for i in np.flatnonzero(~det.detected)],
-        handedness=handedness,
-        mirrored=bool(mirror),
-        focal_px=round(float(focal), 3),
-        motion_scale=[float(s) for s in scale],
-        standoff=float(standoff),
+        handedness=marks.handedness,
+        mirrored=marks.mirrored,
+        focal_px=round(float(placed.focal), 3),
+        motion_scale=[float(s) for s in mapped.scale],
+        standoff=float(options.standoff),
         target_link=part["link"],
-        fit_error_mm={"raw": _stats_mm(raw_err), "rigid_aligned": _stats_mm(rigid_err)},
+        fit_error_mm={"raw": _stats_mm(fit.raw_err), "rigid_aligned": _stats_mm(fit.rigid_err)},
         depth_m={
             "min": round(float(depth.min()), 4),
             "median": round(float(np.median(depth)), 4),
             "max": round(float(depth.max()), 4),
         },
-        reprojection_px=round(reproj, 3),
-        start_palm_angle_deg=round(palm_angle, 2),
+        reprojection_px=round(placed.reprojection_px, 3),
+        start_palm_angle_deg=round(mapped.palm_angle_deg, 2),
         seconds={
             "detect": round(det.seconds, 3),
-            "fit": round(fit_seconds, 3),
+            "fit": round(fit.seconds, 3),
             "total": round(total, 3),
             "per_frame": round(total / n, 4),
         },
     )
-    return traj, report
+
+
+def video_trajectory(
+    video_path: str | os.PathLike | int,
+    meta: dict,
+    options: VideoOptions | None = None,
+    *,
+    hand_model: HandModel | None = None,
+) -> tuple[Trajectory, VideoReport]:
+    """A MANO trajectory in the object frame at `options.fps` from a hand video (path) or a camera index.
+
+    options: VideoOptions (None: the defaults), checked first. hand_model: the hand to fit (None: the active
+    one, `load_hand_model()`); its side decides the mirroring when options.mirror is None. meta: the asset's
+    metadata, whose movable part (options.target_link, else the first) gives the interaction target.
+    Returns the trajectory and a VideoReport; errors are one-line VideoErrors (ContactArtErrors).
+    """
+    t_start = time.perf_counter()
+    if options is None:
+        options = VideoOptions()
+    elif not isinstance(options, VideoOptions):
+        raise TypeError(f"options must be a VideoOptions, got {type(options).__name__}")
+    options.check()
+    if not isinstance(video_path, int):
+        _open_capture(video_path).release()  # a missing or unreadable file fails first, in one line
+    model = hand_model if hand_model is not None else load_hand_model()
+    part = _target_part(meta, options.target_link)
+
+    marks = _detect(video_path, options, model.side)
+    fit = _fit(marks, model, options)
+    placed = _place(marks, fit, options)
+    mapped = _map_to_object(placed, fit, part, options)
+    traj = _resample(marks.det.timestamps, mapped, fit.shape, options.fps)
+    return traj, _report(str(video_path), marks, fit, placed, mapped, part, options, t_start)

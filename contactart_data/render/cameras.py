@@ -7,7 +7,6 @@ views, so rendering 8 views after 4 gives the same first 4 cameras.
 from __future__ import annotations
 
 import json
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,15 +14,17 @@ from typing import Any
 import numpy as np
 
 from contactart_data.conventions.camera import (
+    FAR,
+    NEAR,
     extrinsics_from_sapien_pose,
     intrinsics_matrix,
     look_at,
     sapien_pose_from_extrinsics,
 )
+from contactart_data.conventions.seeds import stable_rng
 from contactart_data.errors import ContactArtError
 
 PRESETS = ("hemisphere", "ring", "egocentric")
-NEAR, FAR = 0.05, 20.0
 # Focal length per image height: the D415 colour camera (1380 px at 1080 high, 42 deg vertical field of view),
 # which is also the IR imagers' (920 px at 720), so the stereo sensor covers a 4:3 colour image too.
 FOCAL_PER_HEIGHT = 1380.0 / 1080.0
@@ -90,13 +91,6 @@ def _plain(value: Any) -> Any:
     if isinstance(value, (np.integer, int)) and not isinstance(value, bool):
         return int(value)
     return value
-
-
-def view_rng(seed: int, episode_id: str, view: int, stream: str) -> np.random.Generator:
-    """The random stream of one view: depends on (seed, episode, view index, purpose) only."""
-    return np.random.default_rng(
-        [int(seed), zlib.crc32(episode_id.encode()), int(view), zlib.crc32(stream.encode())]
-    )
 
 
 def jittered_intrinsics(
@@ -189,7 +183,7 @@ def sample_cameras(
         return out
     return {
         v: sample_camera(
-            preset, v, view_rng(seed, episode_id, v, "camera"), width, height, centre, extent, hand, **kwargs
+            preset, v, stable_rng(seed, episode_id, v, "camera"), width, height, centre, extent, hand, **kwargs
         )
         for v in views
     }

@@ -10,24 +10,24 @@ from contactart_data.render.stage import RenderOptions, render_dataset
 @click.command("render")
 @click.argument("dataset", type=click.Path(file_okay=False))
 @click.option(
-    "--views", default=8, show_default=True, help="Views per episode; only the missing ones are rendered."
+    "--views", default=RenderOptions.views, show_default=True, help="Views per episode; only the missing ones are rendered."
 )
-@click.option("--width", default=640, show_default=True, help="Image width in pixels.")
-@click.option("--height", default=480, show_default=True, help="Image height in pixels.")
-@click.option("--stereo", default="d415", show_default=True, help="Simulated depth sensor: d415 or none.")
+@click.option("--width", default=RenderOptions.width, show_default=True, help="Image width in pixels.")
+@click.option("--height", default=RenderOptions.height, show_default=True, help="Image height in pixels.")
+@click.option("--stereo", default=RenderOptions.stereo, show_default=True, help="Simulated depth sensor: d415 or none.")
 @click.option(
-    "--stereo-width", default=848, show_default=True, help="IR image width of the sensor (848, 424, 1280)."
+    "--stereo-width", default=RenderOptions.stereo_width, show_default=True, help="IR image width of the sensor (848, 424, 1280)."
 )
 @click.option(
     "--stereo-matcher",
-    default="fast",
+    default=RenderOptions.stereo_matcher,
     show_default=True,
     help="SGBM parameters: fast or d415 (docs/stereo.md).",
 )
 @click.option("--save-ir", is_flag=True, help="Also store the left/right IR images (ir_left, ir_right).")
 @click.option(
     "--cameras",
-    default="hemisphere",
+    default=RenderOptions.cameras,
     show_default=True,
     help="ring, hemisphere, egocentric, or a JSON file of cameras.",
 )
@@ -35,10 +35,10 @@ from contactart_data.render.stage import RenderOptions, render_dataset
     "--episodes", default=None, help="Comma-separated episode ids or globs, or category:NAME (default: all)."
 )
 @click.option(
-    "--shader", default="minimal", show_default=True, help="SAPIEN camera shader: minimal, default or rt."
+    "--shader", default=RenderOptions.shader, show_default=True, help="SAPIEN camera shader: minimal, default or rt."
 )
 @click.option(
-    "--seed", default=0, show_default=True, help="Seed of cameras, lights, materials and sensor noise."
+    "--seed", default=RenderOptions.seed, show_default=True, help="Seed of cameras, lights, materials and sensor noise."
 )
 @click.option("--no-randomise", is_flag=True, help="Fixed lights and the assets' own colours.")
 @click.option(

@@ -19,9 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from contactart_data import __version__
-from contactart_data.errors import ContactArtError
-from contactart_data.render.cameras import PRESETS, Camera, sample_cameras, view_rng
+from contactart_data._version import __version__
+from contactart_data.conventions.seeds import stable_rng
+from contactart_data.errors import ContactArtError, MissingArrayError
+from contactart_data.render.cameras import PRESETS, Camera, sample_cameras
 from contactart_data.render.scene import SHADERS, EpisodeScene, label_map
 from contactart_data.render.stereo import MATCHERS, StereoConfig, d415
 
@@ -47,23 +48,23 @@ class RenderOptions:
     def check(self) -> RenderOptions:
         """Raise ContactArtError naming the first bad option; return self."""
         if self.views < 0:
-            raise ContactArtError(f"--views must be >= 0, got {self.views}")
+            raise ContactArtError(f"views= must be >= 0, got {self.views}")
         if self.width < 8 or self.height < 8:
-            raise ContactArtError(f"image size {self.width}x{self.height} is too small (at least 8x8)")
+            raise ContactArtError(f"image size width={self.width} height={self.height} is too small (at least 8x8)")
         if self.stereo not in STEREO_MODELS:
-            raise ContactArtError(f"unknown stereo model {self.stereo!r}; known: {', '.join(STEREO_MODELS)}")
+            raise ContactArtError(f"unknown stereo={self.stereo!r}; known: {', '.join(STEREO_MODELS)}")
         if self.shader not in SHADERS:
-            raise ContactArtError(f"unknown shader {self.shader!r}; known: {', '.join(SHADERS)}")
+            raise ContactArtError(f"unknown shader={self.shader!r}; known: {', '.join(SHADERS)}")
         if self.cameras not in PRESETS and not Path(self.cameras).is_file():
             raise ContactArtError(
-                f"--cameras {self.cameras!r} is neither a preset ({', '.join(PRESETS)}) nor a file"
+                f"cameras={self.cameras!r} is neither a preset ({', '.join(PRESETS)}) nor a file"
             )
         if self.stereo_matcher not in MATCHERS:
             raise ContactArtError(
-                f"unknown stereo matcher {self.stereo_matcher!r}; known: {', '.join(MATCHERS)}"
+                f"unknown stereo_matcher={self.stereo_matcher!r}; known: {', '.join(MATCHERS)}"
             )
         if self.stereo != "none" and self.stereo_width < 64:
-            raise ContactArtError(f"stereo IR width {self.stereo_width} is too small (at least 64)")
+            raise ContactArtError(f"stereo_width= {self.stereo_width} is too small (at least 64)")
         return self
 
     def stereo_config(self) -> StereoConfig | None:
@@ -100,33 +101,17 @@ def select_episodes(ds, selector: str | None) -> list[str]:
 
 def hand_vertices(ds, episode) -> tuple[np.ndarray | None, np.ndarray | None, dict[str, Any] | None]:
     """Per-frame hand vertices [T, V, 3], faces and the model identity, from the episode's hand parameters."""
-    from contactart_data.hand.layer import posed_vertices
-    from contactart_data.hand.model import hand_model_identity, load_hand_model
+    from contactart_data.hand import hand_model_identity, load_hand_model_for, posed_vertices
 
     try:
         pose = episode["sim/hand_pose"]
         shape = episode["sim/hand_shape"]
         trans = episode["sim/hand_trans"]
-    except ContactArtError:
+    except MissingArrayError:
         return None, None, None
-    wanted = ds.hand_model
-    model = load_hand_model(wanted["name"] if wanted else "standin", side=(wanted or {}).get("side", "right"))
-    identity = hand_model_identity(model)
-    if wanted and wanted.get("sha256") and wanted["sha256"] != identity["sha256"]:
-        raise ContactArtError(
-            f"{ds.path} was recorded with hand model {wanted['name']} ({wanted['sha256'][:12]}), "
-            f"but the available one hashes to {identity['sha256'][:12]}"
-        )
-    verts = posed_vertices(_cached_model(model, identity["sha256"]), pose, shape, trans)
-    return verts, np.asarray(model.f, dtype=np.uint32), identity
-
-
-_MODELS: dict[str, Any] = {}
-
-
-def _cached_model(model, sha256: str):
-    # One model object per identity, so posed_vertices keeps one layer for it across episodes.
-    return _MODELS.setdefault(sha256, model)
+    model = load_hand_model_for(ds.hand_model, where=str(ds.path))
+    verts = posed_vertices(model, pose, shape, trans)
+    return verts, np.asarray(model.f, dtype=np.uint32), hand_model_identity(model)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -191,8 +176,8 @@ def render_episode(
     for v in views:
         cam = cams[v]
         scene.set_camera(cam)
-        appearance = scene.randomise(view_rng(options.seed, episode_id, v, "appearance"), options.randomise)
-        stereo_rng = view_rng(options.seed, episode_id, v, "stereo")
+        appearance = scene.randomise(stable_rng(options.seed, episode_id, v, "appearance"), options.randomise)
+        stereo_rng = stable_rng(options.seed, episode_id, v, "stereo")
         h, w = cam.height, cam.width
         rgb = np.empty((n, h, w, 3), np.uint8)
         depth = np.empty((n, h, w), np.float32)

@@ -16,7 +16,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from contactart_data.conventions.camera import SAPIEN_FROM_OPENCV, intrinsics_matrix
+from contactart_data.conventions.camera import FAR, NEAR, SAPIEN_FROM_OPENCV, intrinsics_matrix
 from contactart_data.errors import ContactArtError
 
 # D415 IR imagers: 1280x720 at f = 920 px; offsets along the RGB camera's SAPIEN +y (left), from SAPIEN's config.
@@ -303,7 +303,7 @@ class ActiveStereoSensor:
             cam = sapien.render.RenderCameraComponent(cfg.ir_width, cfg.ir_height)
             cam.name = name
             cam.local_pose = _offset_pose(offset)
-            cam.set_perspective_parameters(0.05, 20.0, k[0, 0], k[1, 1], k[0, 2], k[1, 2], 0.0)
+            cam.set_perspective_parameters(NEAR, FAR, k[0, 0], k[1, 1], k[0, 2], k[1, 2], 0.0)
             mount.add_component(cam)
             self.cameras.append(cam)
         for comp in _textured_lights(scene):

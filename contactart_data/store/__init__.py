@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from contactart_data.store.dataset import CATEGORIES, Dataset, EpisodeReader, Version, WriteBatch
+from contactart_data.store.dataset import Dataset, EpisodeReader, Version, WriteBatch
 from contactart_data.store.schema import SCHEMA_VERSION, ArraySpec, group_specs
 from contactart_data.store.validate import problems, validate
 
 __all__ = [
-    "CATEGORIES",
     "SCHEMA_VERSION",
     "ArraySpec",
     "Dataset",

@@ -8,7 +8,8 @@ import click
 from rich.console import Console
 from rich.table import Table
 
-from contactart_data.store.dataset import CATEGORIES, Dataset
+from contactart_data.conventions.categories import CATEGORIES
+from contactart_data.store.dataset import Dataset
 from contactart_data.store.validate import problems
 
 _at = click.option("--at", "at", metavar="TAG|SNAPSHOT", default=None, help="Read at this tag or snapshot id.")

@@ -25,8 +25,9 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-from contactart_data import __version__
-from contactart_data.errors import SchemaError, StoreError
+from contactart_data._version import __version__
+from contactart_data.conventions.categories import CATEGORIES, check_category
+from contactart_data.errors import MissingArrayError, SchemaError, StoreError
 from contactart_data.store.schema import (
     SCHEMA_VERSION,
     ArraySpec,
@@ -37,7 +38,6 @@ from contactart_data.store.schema import (
 )
 
 BRANCH = "main"
-CATEGORIES = ("laptop", "drawer", "safe", "microwave", "trashcan")
 LOCK_NAME = ".contactart-commit.lock"
 TAG_NOTES = ".contactart-tag-messages.json"
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -46,9 +46,21 @@ _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
 _IMAGE_NDIM = 3
 FRAMES_PER_SHARD = 32
 
-icechunk.set_logs_filter("error")
-# One Blosc thread: two were slower than one on ~1 MB image chunks, and DataLoader workers parallelise anyway.
-numcodecs.blosc.set_nthreads(1)
+
+
+_CONFIGURED = False
+
+
+def _configure_engines() -> None:
+    """Process-wide settings of the engines under the store, made when a dataset is first opened or created
+    (not at import, so that importing contactart_data changes nothing for a program that never opens one)."""
+    global _CONFIGURED
+    if not _CONFIGURED:
+        # icechunk logs recoverable conflicts and retries at warn level; the store reports its own errors.
+        icechunk.set_logs_filter("error")
+        # One Blosc thread: two were slower than one on ~1 MB image chunks, and DataLoader workers parallelise.
+        numcodecs.blosc.set_nthreads(1)
+        _CONFIGURED = True
 
 
 def _software() -> dict[str, str]:
@@ -147,6 +159,7 @@ class _CommitLock:
 
 
 def _open_repo(path: Path) -> icechunk.Repository:
+    _configure_engines()
     if not path.exists():
         raise StoreError(f"no dataset at {path}: create one with `contactart init {path}`")
     if not (path / "config.yaml").is_file() and not (path / "refs").is_dir():
@@ -163,21 +176,23 @@ def _first_line(exc: BaseException) -> str:
 
 
 class EpisodeReader:
-    """Read access to one stored episode: attributes, arrays (cached handles) and views."""
+    """Read access to one stored episode: attributes, arrays (cached handles), views and label sets.
+
+    Array names are paths inside the episode: 'sim/qpos', 'views/0/rgb', 'labels/<set>/contact'."""
 
     def __init__(self, group: zarr.Group, episode_id: str):
-        self.group = group
+        self._group = group
         self.episode_id = episode_id
         self.attrs = dict(group.attrs)
         self._arrays: dict[str, zarr.Array] = {}
 
     def array(self, name: str) -> zarr.Array:
-        """The zarr array at `name` (e.g. 'sim/qpos' or 'views/0/rgb'); handles are cached."""
+        """The zarr array at `name`; handles are cached. MissingArrayError when there is none."""
         if name not in self._arrays:
             try:
-                node = self.group[name]
+                node = self._group[name]
             except KeyError:
-                raise StoreError(f"episode {self.episode_id} has no array {name}") from None
+                raise MissingArrayError(f"episode {self.episode_id} has no array {name}") from None
             if not isinstance(node, zarr.Array):
                 raise StoreError(f"episode {self.episode_id}: {name} is a group, not an array")
             self._arrays[name] = node
@@ -186,19 +201,49 @@ class EpisodeReader:
     def __getitem__(self, name: str) -> np.ndarray:
         return self.array(name)[...]
 
+    def has_array(self, name: str) -> bool:
+        """Whether the episode has an array at `name`."""
+        try:
+            self.array(name)
+        except StoreError:
+            return False
+        return True
+
+    def _subgroup(self, kind: str, name: str) -> zarr.Group:
+        try:
+            node = self._group[f"{kind}/{name}"]
+        except KeyError:
+            what = {"views": "view", "labels": "label set"}[kind]
+            raise StoreError(f"episode {self.episode_id} has no {what} {name!r}") from None
+        if not isinstance(node, zarr.Group):
+            raise StoreError(f"episode {self.episode_id}: {kind}/{name} is an array, not a group")
+        return node
+
     def view_ids(self) -> list[str]:
         """Names of the rendered views, in numeric order."""
-        if "views" not in self.group:
+        if "views" not in self._group:
             return []
-        return sorted(self.group["views"].group_keys(), key=lambda v: (len(v), v))
+        return sorted(self._group["views"].group_keys(), key=lambda v: (len(v), v))
 
     def view_attrs(self, view: str) -> dict[str, Any]:
         """The camera attributes of one view."""
-        return dict(self.group[f"views/{view}"].attrs)
+        return dict(self._subgroup("views", view).attrs)
+
+    def view_arrays(self, view: str) -> list[str]:
+        """Names of the arrays of one view (rgb, depth, segmentation, stereo_depth, ...), sorted."""
+        return sorted(self._subgroup("views", view).array_keys())
 
     def label_sets(self) -> list[str]:
         """Names of the episode's label sets."""
-        return sorted(self.group["labels"].group_keys()) if "labels" in self.group else []
+        return sorted(self._group["labels"].group_keys()) if "labels" in self._group else []
+
+    def label_attrs(self, labelset: str) -> dict[str, Any]:
+        """The attributes of one label set (its parameters, seed, hand model)."""
+        return dict(self._subgroup("labels", labelset).attrs)
+
+    def label_arrays(self, labelset: str) -> list[str]:
+        """Names of the arrays of one label set, sorted."""
+        return sorted(self._subgroup("labels", labelset).array_keys())
 
 
 class Dataset:
@@ -228,12 +273,12 @@ class Dataset:
     ) -> Dataset:
         """Create an empty dataset at `path` (which must not exist or be an empty folder)."""
         path = Path(path)
-        unknown = [c for c in categories if c not in CATEGORIES]
-        if unknown:
-            raise StoreError(f"unknown category {unknown[0]!r}; known: {', '.join(CATEGORIES)}")
+        for c in categories:
+            check_category(c, StoreError)
         if path.exists() and (not path.is_dir() or any(path.iterdir())):
             raise StoreError(f"{path} already exists and is not empty")
         tmp = path.with_name(f".{path.name}.creating-{os.getpid()}")
+        _configure_engines()
         shutil.rmtree(tmp, ignore_errors=True)
         try:
             repo = icechunk.Repository.create(icechunk.local_filesystem_storage(str(tmp)))
@@ -330,7 +375,7 @@ class Dataset:
             else:
                 hits = [e for e in ids if fnmatch.fnmatchcase(e, term)]
             if not hits:
-                raise StoreError(f"--episodes {term!r} matches no episode of {self.path}")
+                raise StoreError(f"episodes= {term!r} matches no episode of {self.path}")
             chosen.extend(h for h in hits if h not in chosen)
         return sorted(chosen)
 

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import functools
+import importlib.resources
 import json
 import re
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import jsonschema
@@ -14,8 +14,10 @@ import numpy as np
 
 from contactart_data.errors import SchemaError
 
-SCHEMA_DIR = Path(__file__).resolve().parents[1] / "_schemas"
-SCHEMA_VERSION = 1
+# Package data, found through importlib.resources so an installed wheel (not only a checkout) finds it.
+SCHEMA_DIR = importlib.resources.files("contactart_data") / "schemas"
+# 2: object label sets seed their surface samples from the whole asset id (docs/format.md, "Versions").
+SCHEMA_VERSION = 2
 
 _DIM = re.compile(r"^([A-Za-z][A-Za-z0-9]*)(?:\+(\d+))?$")
 

@@ -1,4 +1,7 @@
-"""Small generated episodes that follow the schema: for the demo, tests and store benchmarks."""
+"""Small generated episodes that follow the schema: for tests and the store benchmarks.
+
+`benchmarks/synthetic_store.py` writes a small dataset of them, to try the store commands without simulating.
+"""
 
 from __future__ import annotations
 
@@ -74,26 +77,3 @@ def synthetic_view(
         "stereo_depth": depth + rng.normal(scale=0.003, size=depth.shape).astype(np.float32),
     }
     return attrs, arrays
-
-
-def write_demo(path: str, n_episodes: int = 2, tag: str = "v1") -> None:
-    """Create (or resume) a small dataset of generated episodes with two views each, tagged `tag`."""
-    from contactart_data.store.dataset import Dataset
-
-    ds = Dataset.open(path) if __import__("os").path.exists(path) else Dataset.create(path)
-    with ds.write("demo: generated episodes") as batch:
-        for seed in range(n_episodes):
-            attrs, arrays = synthetic_episode(seed)
-            if batch.add_episode(f"demo-{seed:03d}", attrs, arrays):
-                for view in range(2):
-                    vattrs, varrays = synthetic_view(seed * 10 + view, width=160, height=120)
-                    batch.add_view(f"demo-{seed:03d}", str(view), vattrs, varrays)
-    if tag not in ds.tags():
-        ds.tag(tag, message="demo")
-    print(f"wrote {path}: {len(ds.reopen().episode_ids())} episodes, tag {tag}")
-
-
-if __name__ == "__main__":
-    import sys
-
-    write_demo(sys.argv[1] if len(sys.argv) > 1 else "data/demo")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import tempfile
 from pathlib import Path
 
@@ -44,7 +45,7 @@ def log_episode(
 ) -> dict:
     """Log the episode on the `frame` timeline; returns what was logged (entity paths, frames)."""
     if every < 1:
-        raise ContactArtError(f"--every must be >= 1, got {every}")
+        raise ContactArtError(f"every= must be >= 1, got {every}")
     ep = ds.episode(episode_id)
     all_views = ep.view_ids()
     views = all_views if views is None else views
@@ -83,15 +84,15 @@ def log_episode(
         sets = [s for s in ep.label_sets() if s.startswith("object_")]
         labelset = sets[0] if sets else None
     if labelset is not None:
-        labels = ep.group[f"labels/{labelset}"]
-        sample_points = labels["sample_points"][...].astype(np.float64)
-        sample_links = labels["sample_links"][...]
-        distance = labels["distance"]
-        threshold = float(labels.attrs["threshold"])
-    from contactart_data.hand import load_hand_model, posed_vertices
+        labels = f"labels/{labelset}"
+        sample_points = ep[f"{labels}/sample_points"].astype(np.float64)
+        sample_links = ep[f"{labels}/sample_links"]
+        distance = ep.array(f"{labels}/distance")
+        threshold = float(ep.label_attrs(labelset)["threshold"])
+    from contactart_data.hand import load_hand_model_for, posed_vertices
     from contactart_data.label import posed_samples
 
-    model = load_hand_model()
+    model = load_hand_model_for(ds.hand_model, where=str(ds.path))
     faces = np.asarray(model.f, dtype=np.uint32)
     frames = list(range(0, int(ep.attrs["n_frames"]), every))
     link_pose = ep["sim/link_pose"]
@@ -149,12 +150,9 @@ def _log_cameras(ep, views: list[str], rec: rr.RecordingStream) -> dict[str, dic
             rec.log(f"{base}/image/segmentation", rr.AnnotationContext(
                 [(int(k), v.get("link") or v["kind"]) for k, v in label_map.items()]), static=True)
         names = ["rgb", "depth", "segmentation", "stereo_depth"]
-        cams[view] = {n: ep.array(f"views/{view}/{n}") for n in names if f"views/{view}/{n}" in _array_names(ep, view)}
+        present = ep.view_arrays(view)
+        cams[view] = {n: ep.array(f"views/{view}/{n}") for n in names if n in present}
     return cams
-
-
-def _array_names(ep, view: str) -> set[str]:
-    return {f"views/{view}/{name}" for name, _ in ep.group[f"views/{view}"].arrays()}
 
 
 def view_episode(
@@ -175,13 +173,28 @@ def view_episode(
     if not ds.has_episode(episode_id):
         raise ContactArtError(f"no episode {episode_id!r} in {path}; list them with `contactart info {path} --json`")
     rec = rr.RecordingStream("contactart", recording_id=f"{Path(path).name}/{episode_id}")
-    if spawn:
-        rec.spawn()
-    elif serve:
-        url = rec.serve_grpc()
-        rr.serve_web_viewer(open_browser=False, connect_to=url)
-    else:
-        rec.save(save)
+    if spawn or serve:
+        if spawn:
+            rec.spawn()
+        else:
+            url = rec.serve_grpc()
+            rr.serve_web_viewer(open_browser=False, connect_to=url)
+        return _log_and_flush(ds, episode_id, rec, views, every, max_points)
+    # A file is written beside its destination and renamed when complete, so a failed run (a missing view, a
+    # hand-model mismatch) leaves no half-written .rrd, and an existing file is replaced only by a whole one.
+    partial = Path(f"{save}.partial-{os.getpid()}")
+    try:
+        rec.save(str(partial))
+        info = _log_and_flush(ds, episode_id, rec, views, every, max_points)
+        rec.disconnect()
+        partial.replace(save)
+    finally:
+        partial.unlink(missing_ok=True)
+    return info
+
+
+def _log_and_flush(ds: Dataset, episode_id: str, rec: rr.RecordingStream, views: list[str] | None, every: int,
+                   max_points: int) -> dict:
     info = log_episode(ds, episode_id, rec, views=views, every=every, max_points=max_points)
     rec.flush()
     return info
