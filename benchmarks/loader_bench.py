@@ -1,87 +1,257 @@
-"""Point-cloud loader throughput: samples/s with 0, 1 and 2 DataLoader workers against the raw ceiling (reading
-and decoding the same label-set chunks in one process with no per-sample Python work), and their ratio.
+"""Point-cloud loader throughput: samples/s of cold (first) and warm passes with 0, 1 and 2 DataLoader workers,
+in order, uniformly shuffled and block-shuffled (`BlockShuffleSampler`), against the raw ceiling measured in
+the same run: Blosc-decoding the same stored chunk bytes (fetched beforehand) into arrays, in one process, with
+no zarr or icechunk in the timed loop.
 
-    .venv/bin/python benchmarks/loader_bench.py [--store PATH] [--instances 3] [--views 2] [--points 1024]
+    .venv/bin/python benchmarks/loader_bench.py [--store PATH [--split train]] [--instances 2] [--layout set|frame]
+        [--repeats 3] [--epochs 3] [--window 16] [--cache-sets N] [--shuffled-batches 40] [--workers 0,1,2]
 
-Without --store it builds one in a temporary folder through the real record -> render -> label path.
+Without --store it builds one in a temporary folder through the real record -> render -> label path, shaped
+like a train5 set (recipes/train5.yaml): all five categories, 2 scripted episodes per instance at 5 fps, 2 views
+at 320x240, D415 stereo at 424 wide, 1024-point clouds from clean and stereo depth. `--layout frame` builds it
+with the per-frame point-cloud layout of earlier versions (for before/after figures; reading is unchanged).
+
+Every measurement runs in a fresh subprocess, so "cold" means empty process caches (worker start, store open
+and every label-set read included; the index is read before the clock starts) while the OS page cache holds
+the store's files, as it would on a second run of a training script. Figures are medians over --repeats (warm:
+over every warm pass). A uniformly shuffled pass over many more sets than the caches hold decodes a set for
+nearly every sample, so those passes stop after --shuffled-batches batches. "set reads" replays each order
+through per-worker LRUs of `cache_sets` sets: whole-set decodes of the cold pass and of the warm ones.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
+import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
+ORDERS = ("in-order", "shuffled", "blocks")
+CATEGORIES = ("laptop", "drawer", "safe", "microwave", "trashcan")
 
-def build_store(path: Path, instances: int, views: int, points: int) -> None:
-    """laptop and drawer x `instances`, `views` views at 160x120, point clouds from stereo depth."""
+
+def build_store(path: Path, instances: int, points: int, layout: str) -> None:
+    """All five categories x `instances` x 2 episodes at 5 fps, 2 views at 320x240 with D415 stereo at 424,
+    point clouds from clean and stereo depth; `layout="frame"` writes the point-cloud sets one frame a chunk."""
     from contactart_data.label import LabelOptions, label_contacts
     from contactart_data.record.stage import RecordOptions, record_dataset
     from contactart_data.render.stage import RenderOptions, render_dataset
+    from contactart_data.store import dataset as store
 
-    for category in ("laptop", "drawer"):
-        record_dataset(path, category, RecordOptions(episodes_per_instance=1, fps=5.0), instances=list(range(instances)), progress=False)
-    render_dataset(path, RenderOptions(views=views, width=160, height=120, stereo_width=424), progress=False)
-    label_contacts(path, LabelOptions(points=points, depth="stereo"), progress=False)
+    if layout == "frame":  # the layout of stores written before per-set chunking
+        set_layout = store.chunk_layout
+        store.chunk_layout = lambda shape, per_frame=False, per_set=False: set_layout(shape, per_frame or per_set)
+    for category in CATEGORIES:
+        record_dataset(path, category, RecordOptions(episodes_per_instance=2, fps=5.0),
+                       instances=list(range(instances)), progress=False)
+    render_dataset(path, RenderOptions(views=2, width=320, height=240, stereo_width=424), progress=False)
+    label_contacts(path, LabelOptions(points=points, depth="both"), progress=False)
 
 
-def raw_ceiling(path: str, points: int) -> tuple[int, float]:
-    """(samples, seconds) to read and decode every label-set array the loader reads, once, in this process."""
+def _label_sets(path: str, points: int, split: str) -> list[tuple[str, str]]:
+    """(episode id, label-set path) of every stereo point-cloud set the loader reads, in its order."""
+    from contactart_data import PointCloudDataset
+
+    ds = PointCloudDataset(path, split=split, points=points)
+    return [(ds.index.episodes[k].episode_id, f"labels/{ds.index.label_sets[(k, str(v))]}")
+            for k, v in dict.fromkeys((int(k), int(v)) for k, v, _ in ds.samples)]
+
+
+def _stored_chunks(arr) -> tuple[tuple, list[tuple[int, bytes]]]:
+    """The stored objects of a zarr array chunked along axis 0 only: ((dtype, shape, chunk, inner chunks
+    per object), [(first frame, bytes)]), fetched through the array's own store."""
+    import numpy as np
+    from zarr.codecs import BloscCodec, BytesCodec, ShardingCodec
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.sync import sync
+
+    codecs = arr.metadata.codecs
+    outer = arr.shards or arr.chunks
+    inner = arr.chunks
+    if isinstance(codecs[0], ShardingCodec):
+        codecs = codecs[0].codecs
+    if (len(codecs) != 2 or not isinstance(codecs[0], BytesCodec) or not isinstance(codecs[1], BloscCodec)
+            or tuple(outer[1:]) != tuple(arr.shape[1:])):
+        raise SystemExit(f"{arr.path}: layout not handled by the raw ceiling ({arr.metadata.codecs})")
+    if not arr.ndim or not arr.shape[0]:
+        raise SystemExit(f"{arr.path}: empty or 0-d arrays are not handled by the raw ceiling")
+    starts = list(range(0, arr.shape[0], outer[0]))
+    keys = [(f"{arr.path}/{arr.metadata.encode_chunk_key((s // outer[0],) + (0,) * (arr.ndim - 1))}", None)
+            for s in starts]
+    blobs = sync(arr.store_path.store.get_partial_values(default_buffer_prototype(), keys))
+    meta = (np.dtype(arr.dtype), tuple(arr.shape), tuple(inner), outer[0] // inner[0] if arr.shards else 0)
+    return meta, [(s, b.to_bytes()) for s, b in zip(starts, blobs, strict=True)]
+
+
+def _decode(meta: tuple, objects: list[tuple[int, bytes]]):
+    """Blosc-decode stored objects into one array (sharded objects: inner chunks via the shard index)."""
+    import numcodecs.blosc
+    import numpy as np
+
+    dtype, shape, chunk, per_shard = meta
+    out = np.empty(shape, dtype)
+    for start, blob in objects:
+        if not per_shard:
+            out[start:start + chunk[0]] = np.frombuffer(numcodecs.blosc.decompress(blob), dtype).reshape(chunk)[
+                : shape[0] - start]
+            continue
+        index = np.frombuffer(blob, "<u8", count=2 * per_shard, offset=len(blob) - 16 * per_shard - 4)
+        for i in range(per_shard):
+            off, size = int(index[2 * i]), int(index[2 * i + 1])
+            t = start + i * chunk[0]
+            if t < shape[0] and off != 2**64 - 1:
+                out[t:t + chunk[0]] = np.frombuffer(numcodecs.blosc.decompress(blob[off:off + size]), dtype).reshape(chunk)
+    return out
+
+
+def ceiling_child(path: str, points: int, repeats: int, split: str = "all") -> dict:
+    """Fetch the stored bytes of every array the loader reads from every set, check that decoding them gives
+    zarr's values, then time decoding alone (`repeats` times)."""
+    import numcodecs.blosc
+    import numpy as np
+
     from contactart_data.loaders.datasets import PC_ARRAYS
-    from contactart_data.loaders.index import set_name
     from contactart_data.store import Dataset
 
     ds = Dataset.open(path)
-    sets = []
-    for eid in ds.episode_ids():
+    numcodecs.blosc.set_nthreads(1)  # as the store configures it
+    stored, samples, nbytes, objects = [], 0, 0, 0
+    sets = _label_sets(path, points, split)
+    for eid, name in sets:
         ep = ds.episode(eid)
-        for v in ep.view_ids():
-            sets.append((ep, f"labels/{set_name('stereo', points, 0.005, v)}"))
-    for ep, name in sets:  # open the handles first: the loader keeps them too
+        entry = []
         for a in PC_ARRAYS:
-            ep.array(f"{name}/{a}")
-    n = 0
-    start = time.perf_counter()
-    for ep, name in sets:
-        arrays = {a: ep.array(f"{name}/{a}")[...] for a in PC_ARRAYS}
-        n += len(arrays["points"])
-    return n, time.perf_counter() - start
+            arr = ep.array(f"{name}/{a}")
+            meta, objs = _stored_chunks(arr)
+            if not np.array_equal(_decode(meta, objs), arr[...]):
+                raise SystemExit(f"raw decode of {eid}/{name}/{a} differs from zarr's")
+            entry.append((meta, objs))
+            nbytes += sum(len(b) for _, b in objs)
+            objects += len(objs)
+        samples += ep.array(f"{name}/points").shape[0]
+        stored.append(entry)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for entry in stored:
+            for meta, objs in entry:
+                _decode(meta, objs)
+        times.append(time.perf_counter() - start)
+    chunks = ds.episode(sets[0][0]).array(f"{sets[0][1]}/points").chunks
+    return {"samples": samples, "sets": len(stored), "arrays": len(PC_ARRAYS), "objects": objects,
+            "mb": nbytes / 1e6, "points_chunks": list(chunks), "seconds": times}
 
 
-def loader_rate(path: str, points: int, workers: int, batch: int, epochs: int) -> dict[str, float]:
-    """Cold first epoch (worker start and reads included) and warm later epochs, samples/s."""
+def loader_child(path: str, points: int, workers: int, order: str, batch: int, epochs: int, window: int,
+                 split: str = "all", max_batches: int = 0, cache_sets: int = 0) -> dict:
+    """One DataLoader, `epochs` passes: the first cold (worker start and all reads), the others warm; each pass
+    stops after `max_batches` batches when that is > 0; `cache_sets` > 0 overrides the dataset's default."""
     import torch
 
     from contactart_data import PointCloudDataset
+    from contactart_data.loaders.sampler import BlockShuffleSampler
 
-    ds = PointCloudDataset(path, split="all", points=points)
-    loader = ds.dataloader(num_workers=workers, batch_size=batch, shuffle=True,
-                           generator=torch.Generator().manual_seed(0), persistent_workers=workers > 0)
-    times = []
-    for _ in range(epochs):
-        start = time.perf_counter()
-        first = None
-        for _b in loader:
-            first = first or time.perf_counter()
-        end = time.perf_counter()
-        times.append((end - start, first - start))
-    n = len(ds)
-    warm = sum(t for t, _ in times[1:]) / max(1, len(times) - 1)
-    return {"samples": n, "cold": n / times[0][0], "first_batch_s": times[0][1], "warm": n / warm, "context": loader.multiprocessing_context.get_start_method() if workers else "-"}
+    ds = PointCloudDataset(path, split=split, points=points, **({"cache_sets": cache_sets} if cache_sets else {}))
+    kw: dict = {"shuffle": False}
+    sampler = None
+    if order == "shuffled":
+        kw = {"shuffle": True, "generator": torch.Generator().manual_seed(0)}
+    elif order == "blocks":
+        sampler = BlockShuffleSampler.from_dataset(ds, batch_size=batch, num_workers=workers, window=window, seed=0)
+        kw = {"sampler": sampler}
+    loader = ds.dataloader(num_workers=workers, batch_size=batch, persistent_workers=workers > 0, **kw)
+    passes, first = [], None
+    for epoch in range(epochs):
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        seen, start = 0, time.perf_counter()
+        for i, b in enumerate(loader):
+            if first is None:
+                first = time.perf_counter() - start
+            seen += len(b["index"])
+            if i + 1 == max_batches:
+                break
+        passes.append((seen, time.perf_counter() - start))
+        if seen != (min(len(ds), max_batches * batch) if max_batches else len(ds)):
+            raise SystemExit(f"saw {seen} samples in a pass over {len(ds)}")
+    ctx = loader.multiprocessing_context.get_start_method() if workers else "-"
+    sets = [(int(k), int(v)) for k, v, _ in ds.samples]
+    return {"samples": len(ds), "passes": passes, "first_batch_s": first, "context": ctx,
+            "cache_sets": ds.cache_sets, "set_reads": set_reads(ds, sampler, sets, workers, batch, epochs, kw.get("shuffle", False),
+                                   max_batches)}
+
+
+def set_reads(ds, sampler, sets: list, workers: int, batch: int, epochs: int, shuffled: bool,
+              max_batches: int = 0) -> list[int]:
+    """Whole-set decodes per epoch, all workers together, simulated: the loader's order through per-worker LRUs
+    of `ds.cache_sets` sets (batch i goes to worker i % workers; the uniform shuffle by an equivalent draw)."""
+    from collections import OrderedDict
+
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    caches = [OrderedDict() for _ in range(max(1, workers))]
+    out = []
+    for epoch in range(epochs):
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+            order = list(sampler)
+        elif shuffled:
+            order = torch.randperm(len(sets), generator=gen).tolist()
+        else:
+            order = list(range(len(sets)))
+        reads = 0
+        for i in range(0, min(len(order), max_batches * batch) if max_batches else len(order), batch):
+            cache = caches[(i // batch) % len(caches)]
+            for j in order[i:i + batch]:
+                key = sets[j]
+                if key in cache:
+                    cache.move_to_end(key)
+                    continue
+                reads += 1
+                cache[key] = True
+                while len(cache) > ds.cache_sets:
+                    cache.popitem(last=False)
+        out.append(reads)
+    return out
+
+
+def runs_cache(runs: dict) -> int:
+    """The cache_sets the loaders ran with."""
+    return next(iter(runs.values()))[0]["cache_sets"]
+
+
+def _child(kind: str, **kw) -> dict:
+    """Run a measurement in a fresh interpreter (so workers fork from a process that never ran icechunk)."""
+    res = subprocess.run([sys.executable, __file__, "--child", kind, json.dumps(kw)], capture_output=True, text=True)
+    if res.returncode:
+        raise SystemExit(f"{kind} measurement {kw} failed:\n{res.stderr[-3000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
-    """Run the benchmark and print a markdown table."""
+    """Run the benchmark and print markdown tables."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--store")
-    ap.add_argument("--instances", type=int, default=3)
-    ap.add_argument("--views", type=int, default=2)
+    ap.add_argument("--store", help="an existing store (default: build one in a temporary folder)")
+    ap.add_argument("--instances", type=int, default=2, help="instances per category of the built store")
+    ap.add_argument("--layout", choices=("set", "frame"), default="set", help="point-cloud layout of the built store")
     ap.add_argument("--points", type=int, default=1024)
+    ap.add_argument("--split", default="all", help="the loader's split (train for a training pass)")
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--epochs", type=int, default=3, help="passes per loader: 1 cold, then warm")
+    ap.add_argument("--window", type=int, default=16, help="BlockShuffleSampler window (sets)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--cache-sets", type=int, default=0, help="the datasets' cache_sets (0: their default)")
+    ap.add_argument("--shuffled-batches", type=int, default=40,
+                    help="uniformly shuffled passes stop after this many batches (0: whole passes)")
+    ap.add_argument("--workers", default="0,1,2")
+    ap.add_argument("--orders", default=",".join(ORDERS))
     args = ap.parse_args()
     tmp = None
     path = args.store
@@ -89,36 +259,53 @@ def main() -> None:
         tmp = tempfile.TemporaryDirectory(prefix="contactart-loader-bench-")
         path = str(Path(tmp.name) / "ds")
         t = time.perf_counter()
-        # The store is built in a subprocess, so that this process never runs icechunk before forking workers.
-        import subprocess
-        import sys
-
-        subprocess.run([sys.executable, __file__, "--build-only", path, str(args.instances), str(args.views),
-                        str(args.points)], check=True)
-        print(f"built {path} in {time.perf_counter() - t:.0f} s")
-    # Loaders first (they fork from a process that has not used icechunk), the raw ceiling last.
-    # Workers first, while this process has not run icechunk (so dataloader() forks); 0 workers then reads here.
-    rows = {w: loader_rate(path, args.points, w, args.batch, args.epochs) for w in (2, 1, 0)}
-    n, seconds = raw_ceiling(path, args.points)
-    ceiling = n / seconds
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; "
-          f"{n} samples of {args.points} points, batch {args.batch}, {args.epochs} epochs")
-    print(f"raw ceiling (read + decode every label-set chunk once, 1 process): {ceiling:.0f} samples/s")
-    print("| workers | start | first batch s | cold epoch samples/s (reads included) | cold / ceiling "
-          "| warm epoch samples/s (sets cached) |")
-    print("|---|---|---|---|---|---|")
-    for w in sorted(rows):
-        r = rows[w]
-        print(f"| {w} | {r['context']} | {r['first_batch_s']:.2f} | {r['cold']:.0f} | {r['cold'] / ceiling:.2f} | "
-              f"{r['warm']:.0f} |")
+        _child("build", path=path, instances=args.instances, points=args.points, layout=args.layout)
+        print(f"built {path} ({args.layout} layout) in {time.perf_counter() - t:.0f} s")
+    workers = [int(w) for w in args.workers.split(",")]
+    orders = [o for o in args.orders.split(",") if o]
+    ceilings: list[float] = []
+    runs: dict[tuple[int, str], list[dict]] = {(w, o): [] for w in workers for o in orders}
+    load = [os.getloadavg()[0]]
+    for r in range(args.repeats):
+        c = _child("ceiling", path=path, points=args.points, repeats=3, split=args.split)
+        ceilings.append(c["samples"] / statistics.median(c["seconds"]))
+        combos = list(runs)
+        for w, o in combos[r % len(combos):] + combos[: r % len(combos)]:  # rotate the order across repeats
+            runs[(w, o)].append(_child("loader", path=path, points=args.points, workers=w, order=o,
+                                       batch=args.batch, epochs=args.epochs, window=args.window,
+                                       split=args.split, max_batches=args.shuffled_batches if o == "shuffled" else 0,
+                                       cache_sets=args.cache_sets))
+        load.append(os.getloadavg()[0])
+    ceiling = statistics.median(ceilings)
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load (1 min) "
+          f"{min(load):.1f}-{max(load):.1f}; store {path}, split {args.split}")
+    print(f"{c['sets']} sets ({c['arrays']} arrays each, points chunks {c['points_chunks']}), {c['samples']} samples, "
+          f"{c['objects'] / c['sets']:.0f} stored objects/set, {c['mb']:.1f} MB compressed; batch {args.batch}, "
+          f"{args.epochs} passes, window {args.window}, cache_sets {runs_cache(runs)}, medians of {args.repeats}")
+    print(f"raw ceiling (Blosc decode of the fetched bytes, 1 process): {ceiling:.0f} samples/s "
+          f"(runs {', '.join(f'{x:.0f}' for x in ceilings)})")
+    print("| order | workers | start | first batch s | cold samples/s | cold / ceiling | warm samples/s "
+          "| warm / ceiling | set reads cold / warm |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for (w, o), rs in runs.items():
+        cold = statistics.median(n / s for x in rs for n, s in x["passes"][:1])
+        warm = statistics.median(n / s for x in rs for n, s in x["passes"][1:]) if args.epochs > 1 else float("nan")
+        first = statistics.median(x["first_batch_s"] for x in rs)
+        reads = rs[0]["set_reads"]
+        label = f"{o} (first {args.shuffled_batches} batches)" if o == "shuffled" and args.shuffled_batches else o
+        print(f"| {label} | {w} | {rs[0]['context']} | {first:.2f} | {cold:.0f} | {cold / ceiling:.2f} | {warm:.0f} | "
+              f"{warm / ceiling:.2f} | {reads[0]} / {'-'.join(str(x) for x in sorted(set(reads[1:])))} |")
     if tmp is not None:
         tmp.cleanup()
 
 
 if __name__ == "__main__":
-    import sys
-
-    if len(sys.argv) > 1 and sys.argv[1] == "--build-only":
-        build_store(Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]))
+    if len(sys.argv) > 1 and sys.argv[1] == "--child":
+        kind, kw = sys.argv[2], json.loads(sys.argv[3])
+        if kind == "build":
+            build_store(Path(kw["path"]), kw["instances"], kw["points"], kw["layout"])
+            print("{}")
+        else:
+            print(json.dumps((ceiling_child if kind == "ceiling" else loader_child)(**kw)))
     else:
         main()

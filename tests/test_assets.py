@@ -449,3 +449,77 @@ def test_partnet_continuous_joint(partnet_dir, tmp_path, scene):
     )
     art = load_articulation(scene, tmp_path / "out" / meta["id"] / meta["urdf"])
     assert not np.isfinite(np.asarray(art.get_qlimits())).any()
+
+
+# -- part slots (conventions.slots) ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_every_generated_instance_maps_to_slots(generated, category):
+    from contactart_data.conventions.slots import part_slots, slot_names
+
+    names = slot_names(category)
+    role_of = {"base": "base", "body": "base", "lid": "lid", "door": "door", "pedal": "pedal"}
+    for folder in generated[category]:
+        meta = load_asset_meta(folder)
+        slots = part_slots(meta)
+        assert sorted(slots) == sorted(p["link"] for p in meta["parts"])  # every part has a slot ...
+        assert len(set(slots.values())) == len(slots)  # ... of its own
+        parts = {p["link"]: p for p in meta["parts"]}
+        for link, slot in slots.items():
+            want = "drawer" if names[slot].startswith("drawer_") else role_of[names[slot]]
+            assert parts[link]["role"] == want, (meta["id"], link, names[slot])
+        # drawers: drawer_0 is the lowest, heights strictly increase with the slot index
+        drawers = sorted((slot, parts[link]["box"]["center"][2]) for link, slot in slots.items()
+                         if names[slot].startswith("drawer_"))
+        if category == "drawer":
+            assert [s for s, _ in drawers] == list(range(1, 1 + len(drawers)))
+            heights = [z for _, z in drawers]
+            assert heights == sorted(heights) and len(set(heights)) == len(heights), (meta["id"], heights)
+    if category in ("drawer", "trashcan"):  # the optional parts occur among the 16
+        used = {names[s] for f in generated[category] for s in part_slots(load_asset_meta(f)).values()}
+        assert {"drawer_3" if category == "drawer" else "pedal"} <= used
+
+
+def test_partnet_objects_map_to_slots(imported):
+    from contactart_data.conventions.slots import part_slots, slot_names
+
+    got = {}
+    for pid, folder in imported.items():
+        meta = load_asset_meta(folder)
+        got[pid] = {link: slot_names(meta["category"])[s] for link, s in part_slots(meta).items()}
+    assert got == {"10211": {"link_0": "base", "link_1": "lid"},
+                   "40147": {"link_0": "door", "link_1": "drawer_0", "link_2": "body"},
+                   "7310": {"link_0": "door", "link_1": "body"}}
+
+
+def test_partnet_part_without_a_slot_fails_at_import(partnet_dir, tmp_path):
+    # A microwave imported as a laptop: its door has no laptop slot. One line naming the part; nothing written.
+    with pytest.raises(AssetError) as err:
+        import_partnet(partnet_dir / "7310", tmp_path, category="laptop")
+    message = str(err.value)
+    assert "\n" not in message and "part 'link_0' has role 'door', which no laptop slot takes" in message
+    assert list(tmp_path.iterdir()) == []
+    from contactart_data.cli import main
+
+    result = CliRunner().invoke(main, ["assets", "import", str(partnet_dir / "7310"), "--out", str(tmp_path),
+                                       "--category", "laptop"])
+    assert result.exit_code == 2 and "which no laptop slot takes" in result.output
+
+
+def test_slot_rules_name_the_offending_part():
+    from contactart_data.conventions.slots import part_slots
+
+    def meta(category, parts):
+        return {"id": "x-1", "category": category,
+                "parts": [{"link": n, "role": r, "box": {"center": [0, 0, z]}} for n, r, z in parts]}
+
+    with pytest.raises(AssetError, match="parts 'a' and 'b' both map to slot 'door'"):
+        part_slots(meta("safe", [("base", "base", 0), ("a", "door", 0), ("b", "door", 0)]))
+    with pytest.raises(AssetError, match="part 'd4' is drawer 5 from the bottom"):
+        part_slots(meta("drawer", [("base", "base", 0)] + [(f"d{i}", "drawer", i) for i in range(5)]))
+    with pytest.raises(AssetError, match="part 'h' has role 'handle'"):
+        part_slots(meta("laptop", [("base", "base", 0), ("h", "handle", 0)]))
+    # drawers are ordered by height, not by link name
+    assert part_slots(meta("drawer", [("base", "base", 0), ("top", "drawer", 0.5), ("low", "drawer", 0.1)])) == {
+        "base": 0, "low": 1, "top": 2}

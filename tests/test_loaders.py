@@ -19,13 +19,11 @@ from contactart_data import ContactArtError, FrameDataset, PointCloudDataset, Se
 from contactart_data.conventions.nocs import box_corners, points_to_nocs
 from contactart_data.label import LabelOptions, label_contacts
 from contactart_data.loaders import Compose, Dropout, Jitter, RotateUp, collate
-from contactart_data.loaders.index import split_of
 from contactart_data.record.stage import RecordOptions, record_dataset
 from contactart_data.render.stage import RenderOptions, render_dataset
 from contactart_data.store import Dataset
 
 POINTS = 512
-SPLIT = (0.5, 0.0, 0.5)  # a 5-instance store: halves give non-empty train and test splits
 REPO = Path(__file__).resolve().parents[1]
 OPTS = RenderOptions(views=1, width=160, height=120, stereo_width=424)
 
@@ -60,7 +58,13 @@ PC_KEYS = {
     "part_trans": (("P", 3), torch.float32), "part_scale": (("P",), torch.float32),
     "part_extents": (("P", 3), torch.float32), "box_center": (("P", 3), torch.float32),
     "nocs_center": (("P", 3), torch.float32), "boxes": (("P", 8, 3), torch.float32),
-    "part_valid": (("P",), torch.bool), "qpos": (("J",), torch.float32), "joint_valid": (("J",), torch.bool),
+    "slot_valid": (("P",), torch.bool), "qpos": (("J",), torch.float32), "joint_valid": (("J",), torch.bool),
+    "seg_slot": (("N",), torch.int64), "slot_visible": (("P",), torch.bool),
+    "part_nocs_scale": (("P",), torch.float32), "part_nocs_trans": (("P", 3), torch.float32),
+    "part_center": (("P", 3), torch.float32), "nocs_box": (("P", 8, 3), torch.float32),
+    "joint_type": (("P",), torch.int64), "joint_axis": (("P", 3), torch.float32),
+    "joint_pivot": (("P", 3), torch.float32), "joint_state": (("P",), torch.float32),
+    "joint_limits": (("P", 2), torch.float32), "crop": ((4,), torch.int64),
     "hand_pose": ((48,), torch.float32), "hand_shape": ((10,), torch.float32), "hand_trans": ((3,), torch.float32),
     "hand_joints": ((21, 3), torch.float32), "intrinsics": ((3, 3), torch.float32),
     "extrinsics": ((4, 4), torch.float32), "up": ((3,), torch.float32), "category": ((), torch.int64),
@@ -94,15 +98,15 @@ def test_shapes_dtypes_and_padding(store):
         _check_shapes(s, ds.max_parts[cat], ds.max_joints[cat])
         assert s["category_name"] == cat and ds.categories[int(s["category"])] == cat
         assert s["episode_id"].startswith(s["instance_id"])
-        assert s["part_valid"].any()
-    # A mixed batch pads P and J to the batch maximum, with part_valid / joint_valid False in the padding.
+        assert s["slot_valid"].any()
+    # A mixed batch pads P and J to the batch maximum, with slot_valid / joint_valid False in the padding.
     batch = collate([ds[i] for i in by_cat.values()])
     P, J = max(ds.max_parts.values()), max(ds.max_joints.values())
     _check_shapes(batch, P, J, prefix=(len(by_cat),))
     small = min(by_cat, key=lambda c: ds.max_parts[c])
     row = list(by_cat).index(small)
     if ds.max_parts[small] < P:
-        assert not batch["part_valid"][row, ds.max_parts[small]:].any()
+        assert not batch["slot_valid"][row, ds.max_parts[small]:].any()
         assert (batch["part_rot"][row, ds.max_parts[small]:] == 0).all()
 
 
@@ -111,7 +115,7 @@ def test_boxes_round_trip(store):
     checked = 0
     for i in range(0, len(ds), 3):
         s = ds[i]
-        valid = s["part_valid"]
+        valid = s["slot_valid"]
         canon = box_corners(s["box_center"].double(), s["part_extents"].double())  # [P, 8, 3]
         boxes = canon @ s["part_rot"].double().transpose(-1, -2) + s["part_trans"].double()[:, None]
         assert torch.allclose(boxes[valid], s["boxes"][valid].double(), atol=1e-5)
@@ -123,8 +127,8 @@ def test_boxes_round_trip(store):
 def _nocs_errors(s):
     """|NOCS recomputed from the points and GT - stored NOCS| x scale, in metres, over object points."""
     errs = []
-    for k in np.flatnonzero(s["part_valid"].numpy()):
-        mask = (s["seg"] == 2 + int(k)).numpy()
+    for k in np.flatnonzero(s["slot_valid"].numpy()):
+        mask = (s["seg_slot"] == 2 + int(k)).numpy()
         if not mask.any():
             continue
         pose = np.eye(4)
@@ -147,18 +151,24 @@ def test_nocs_round_trip_clean_and_stereo(store):
 
 
 def test_splits_disjoint_and_stable_after_append(store):
-    sets = {sp: set(_pc(store, split=sp, version="v1", split_fractions=SPLIT).instances) for sp in ("train", "test")}
+    # The split is stored with the dataset (conventions.splits): laptop 0, 1 and drawer 0, 1 at v1 take
+    # train/val each (the rule's first two), and the appended laptop 2 goes to train.
+    def splits(**kw):
+        return {sp: set(_pc(store, split=sp, **kw).instances) for sp in ("train", "val", "test")}
+
+    old, latest = splits(version="v1"), splits()
     everything = set(_pc(store, version="v1").instances)
-    assert sets["train"] and sets["test"] and not sets["train"] & sets["test"]
-    assert sets["train"] | sets["test"] == everything
-    latest = {sp: set(_pc(store, split=sp, split_fractions=SPLIT).instances) for sp in ("train", "test")}
-    assert len(set(_pc(store).instances)) == len(everything) + 1
-    for sp in sets:
-        assert sets[sp] <= latest[sp]  # appending an instance moves no old one
-    seed = Dataset.open(store).attrs["split_seed"]
-    assert all(split_of(seed, a, SPLIT) == "test" for a in latest["test"])
+    assert old["train"] and old["val"] and not old["train"] & old["val"] and not old["test"]
+    assert old["train"] | old["val"] == everything and len(set(_pc(store).instances)) == len(everything) + 1
+    for sp in old:
+        assert old[sp] <= latest[sp]  # appending an instance moves no old one
+    stored = Dataset.open(store).attrs["splits"]["assigned"]
+    assert {a: sp for sp, ids in latest.items() for a in ids} == {a: sp for c in stored.values() for a, sp in c.items()}
     # Every loader agrees: frames and sequences split the same way.
-    assert set(FrameDataset(store, split="test", points=POINTS, split_fractions=SPLIT).instances) == latest["test"]
+    assert set(FrameDataset(store, split="val", points=POINTS).instances) == latest["val"]
+    assert set(SequenceDataset(store, split="train", points=POINTS).instances) == latest["train"]
+    with pytest.raises(ContactArtError, match="stores its split"):
+        _pc(store, split_fractions=(0.5, 0.0, 0.5))
 
 
 def test_split_file_overrides(store, tmp_path):
@@ -253,7 +263,7 @@ def test_transforms_seeded_and_consistent(store):
     _same([b], [rot[i]])  # seeded by (seed, epoch, index)
     # Points and GT move together: the NOCS round trip and the box round trip still hold.
     assert _nocs_errors(b).max() < 1e-3
-    valid = b["part_valid"]
+    valid = b["slot_valid"]
     canon = box_corners(b["box_center"].double(), b["part_extents"].double())
     boxes = canon @ b["part_rot"].double().transpose(-1, -2) + b["part_trans"].double()[:, None]
     assert torch.allclose(boxes[valid], b["boxes"][valid].double(), atol=1e-5)
@@ -311,7 +321,7 @@ def test_frame_and_sequence_datasets(store):
     one = _pc(store)
     assert torch.equal(first["points"][2], one[2]["points"]) and torch.equal(first["points"][0], one[0]["points"])
     batch = collate([seq[0], seq[len(seq) - 1]])
-    assert batch["part_valid"].shape[:2] == (2, 3)
+    assert batch["slot_valid"].shape[:2] == (2, 3)
     imgs = SequenceDataset(store, split="all", points=POINTS, window=(0, 1), keys=("rgb", "qpos"))
     assert set(imgs[0]) >= {"rgb", "qpos", "window_valid"} and imgs[0]["rgb"].shape == (2, h, w, 3)
 
@@ -344,3 +354,35 @@ def test_errors_from_the_index_subprocess(store):
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, timeout=120).stdout
     lines = out.strip().splitlines()
     assert len(lines) == 2 and "contactart label-contacts" in lines[0] and "unknown version 'nope'" in lines[1], out
+
+
+def test_sequence_dataset_applies_its_transform_to_the_whole_window(store):
+    window = (-2, 0, 2)
+    plain = SequenceDataset(store, split="all", points=POINTS, window=window)
+    turned = SequenceDataset(store, split="all", points=POINTS, window=window, transform=RotateUp(), seed=1)
+    i = len(plain) // 2
+    a, b = plain[i], turned[i]
+    assert not torch.allclose(a["points"], b["points"])
+    # One rigid motion for every step: the same rotation, about the anchor frame's centroid.
+    R = b["part_rot"][1, 0].double() @ a["part_rot"][1, 0].double().T
+    c = a["points"][1].double().mean(0)
+    for step in range(len(window)):
+        assert torch.allclose(b["part_rot"][step, 0].double(), R @ a["part_rot"][step, 0].double(), atol=1e-5)
+        moved = (a["points"][step].double() - c) @ R.T + c
+        assert (moved - b["points"][step].double()).norm(dim=-1).max() < 1e-5
+        assert torch.allclose(b["part_rot6d"][step], torch.cat([b["part_rot"][step][..., 0],
+                                                                 b["part_rot"][step][..., 1]], -1))
+
+
+def test_crop_box_is_returned(store):
+    ds = _pc(store)
+    k, v, t = (int(x) for x in ds.samples[3])
+    ep = Dataset.open(store).episode(ds.index.episodes[k].episode_id)
+    stored = ep[f"labels/{ds.index.label_sets[(k, str(v))]}/crop"][t]
+    s = ds[3]
+    assert s["crop"].tolist() == stored.tolist()
+    x0, y0, x1, y1 = s["crop"].tolist()
+    assert 0 <= x0 < x1 <= OPTS.width and 0 <= y0 < y1 <= OPTS.height
+    # every point's pixel lies inside the crop
+    u, w = s["pixel"][: int(s["n_valid"])] % OPTS.width, s["pixel"][: int(s["n_valid"])] // OPTS.width
+    assert ((u >= x0) & (u < x1) & (w >= y0) & (w < y1)).all()

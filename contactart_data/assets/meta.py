@@ -18,6 +18,7 @@ import numpy as np
 from contactart_data.assets.mesh import link_mesh
 from contactart_data.assets.urdf import Robot, link_poses
 from contactart_data.conventions.nocs import nocs_scale, tight_box
+from contactart_data.conventions.slots import part_slots
 from contactart_data.errors import AssetError
 
 SCHEMA_VERSION = 1
@@ -138,6 +139,7 @@ def describe(
         "parts": parts,
     }
     validate_meta(meta)
+    part_slots(meta)  # every part must take one of its category's slots: fail at import, naming the part
     return meta
 
 

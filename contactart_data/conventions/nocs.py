@@ -96,3 +96,27 @@ def points_in_box(points, center, extents, pose=None, tol: float = 0.0):
     half = as_like(extents, points) / 2.0 + tol
     inside = abs(points - center[..., None, :]) <= half[..., None, :]
     return inside.all(-1)
+
+
+def umeyama_targets(part_rot, part_trans, part_scale, box_center, box_extents, nocs_center):
+    """The pose targets of the Umeyama form p = s R n + T, which maps a part's NOCS n to its (camera) point p.
+
+    Inputs (broadcast over leading dims): part_rot (..., 3, 3) and part_trans (..., 3), the part pose (rest frame
+    to camera); part_scale (...,) the NOCS scale s; box_center, box_extents and nocs_center (..., 3) in the rest
+    frame. From NOCS(p) = (R^T (p - t) - c) / s + 0.5:
+
+        p = s R n + T,   T = R c + t - 0.5 s R 1
+
+    Returns (s (...,), T (..., 3), nocs_box (..., 8, 3): the part box's corners in NOCS coordinates, and
+    part_center (..., 3): the box centre in the camera frame = the mean of the posed box corners, where T_err is
+    measured)."""
+    rot = as_like(part_rot, part_rot)
+    trans, scale = as_like(part_trans, rot), as_like(part_scale, rot)
+    center, extents, c = as_like(box_center, rot), as_like(box_extents, rot), as_like(nocs_center, rot)
+    lib = array_lib(rot)
+    half = 0.5 * scale[..., None] * rot.sum(-1)  # 0.5 s R 1 (R 1 = the row sums)
+    T = (rot @ c[..., None])[..., 0] + trans - half
+    safe = lib.where(scale > 0, scale, 1.0 + 0.0 * scale)  # padded slots have s = 0
+    nocs_box = box_corners((center - c) / safe[..., None] + 0.5, extents / safe[..., None])
+    part_center = (rot @ center[..., None])[..., 0] + trans
+    return scale, T, nocs_box, part_center

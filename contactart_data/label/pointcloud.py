@@ -7,15 +7,14 @@ import numpy as np
 from contactart_data.conventions.camera import backproject
 from contactart_data.conventions.frames import pose_from_pq
 from contactart_data.conventions.nocs import box_corners, part_pose, points_to_nocs
+from contactart_data.conventions.slots import SEG_FIRST_PART, SEG_HAND
 from contactart_data.label.distance import point_mesh_distance
-
-BACKGROUND, HAND, FIRST_PART = 0, 1, 2
 
 
 def crop_box(seg: np.ndarray, rng: np.random.Generator, margin=(0.05, 0.15), jitter: float = 0.05):
     """[x0, y0, x1, y1) around hand and object pixels, grown by a sampled margin and shifted by jitter, as a
     detector would give; None when neither is visible."""
-    ys, xs = np.nonzero(seg >= HAND)
+    ys, xs = np.nonzero(seg >= SEG_HAND)
     if len(xs) == 0:
         return None
     h, w = seg.shape
@@ -97,13 +96,13 @@ def label_frame(
     poses, valid_parts = part_poses_world(link_pose_t, meta, link_names)
     parts = {p["link"]: p for p in meta["parts"]}
     for i, name in enumerate(link_names):
-        mask = labels == FIRST_PART + i
+        mask = labels == SEG_FIRST_PART + i
         if mask.any() and valid_parts[i]:
             part = parts[name]
             nocs[mask] = points_to_nocs(clean_world[mask], np.asarray(part["nocs"]["center"]),
                                         np.float64(part["nocs"]["scale"]), pose=poses[i])
     dist, _ = point_mesh_distance(clean_world, hand_verts, hand_faces, exact_within=max(0.01, 2 * threshold))
-    on_object = labels >= FIRST_PART
+    on_object = labels >= SEG_FIRST_PART
     out.update(
         points=cam_points.astype(np.float32),
         seg=labels,

@@ -10,7 +10,8 @@ from typing import Any
 
 _WHERE = {
     "FrameDataset": "datasets", "PointCloudDataset": "datasets", "SequenceDataset": "datasets", "collate": "datasets",
-    "rot6d": "datasets", "icechunk_runtime_live": "index", "read_split_file": "index", "split_of": "index",
+    "rot6d": "targets", "set_pose_targets": "targets", "BlockShuffleSampler": "sampler",
+    "icechunk_runtime_live": "index", "read_split_file": "index", "resolve_splits": "index", "split_of": "index",
     "Compose": "transforms", "Dropout": "transforms", "Jitter": "transforms", "RotateUp": "transforms",
 }
 __all__ = sorted(_WHERE)

@@ -13,26 +13,31 @@ from typing import Any
 import numpy as np
 import torch
 
+from contactart_data.conventions.slots import SEG_FIRST_PART, seg_to_slot, slot_names
 from contactart_data.errors import ContactArtError
 from contactart_data.loaders.index import (
-    DEFAULT_FRACTIONS,
+    JOINT_NONE,
     SPLITS,
     StoreIndex,
     build_index_safely,
     icechunk_runtime_live,
     read_split_file,
+    resolve_splits,
     set_name,
-    split_of,
 )
+from contactart_data.loaders.targets import set_pose_targets
 
 # Label-set arrays a point-cloud sample reads, and the names it returns them under.
 PC_ARRAYS = ("points", "seg", "nocs", "contact", "contact_dist", "pixel", "valid", "part_rot", "part_trans",
-             "part_scale", "boxes", "part_valid", "qpos", "hand_pose", "hand_trans", "hand_keypoints")
+             "part_scale", "boxes", "part_valid", "qpos", "hand_pose", "hand_trans", "hand_keypoints", "crop")
 GT_ARRAYS = ("part_rot", "part_trans", "part_scale", "boxes", "part_valid", "qpos", "hand_pose", "hand_trans",
-             "hand_keypoints")
+             "hand_keypoints", "crop")
 IMAGE_KEYS = ("rgb", "depth", "stereo_depth", "segmentation")
-PER_PART = ("part_rot", "part_rot6d", "part_trans", "part_scale", "part_extents", "box_center", "nocs_center",
-            "boxes", "part_valid")
+# Per-slot keys and the number of trailing (non-slot) dims of each, for padding mixed-category batches.
+PER_PART = {"part_rot": 2, "part_rot6d": 1, "part_trans": 1, "part_scale": 0, "part_extents": 1, "box_center": 1,
+            "nocs_center": 1, "boxes": 2, "slot_valid": 0, "slot_visible": 0, "part_nocs_scale": 0,
+            "part_nocs_trans": 1, "part_center": 1, "nocs_box": 2, "joint_type": 0, "joint_axis": 1,
+            "joint_pivot": 1, "joint_state": 0, "joint_limits": 1}
 PER_JOINT = ("qpos", "joint_valid")
 OPEN_TIMEOUT_S = 30.0
 
@@ -63,11 +68,6 @@ def _open_store(path: str, snapshot_id: str):
     return out["ds"]
 
 
-def rot6d(rot: np.ndarray) -> np.ndarray:
-    """6D rotation (Zhou et al. 2019): the first two columns of R, [..., 6] = (R[:, 0], R[:, 1])."""
-    return np.concatenate([rot[..., :, 0], rot[..., :, 1]], axis=-1)
-
-
 class _StoreDataset(torch.utils.data.Dataset):
     """Common machinery: the index at one snapshot, the split, lazy per-process store handles and caches."""
 
@@ -82,7 +82,7 @@ class _StoreDataset(torch.utils.data.Dataset):
         threshold: float = 0.005,
         transform: Callable | None = None,
         split_file: str | os.PathLike | None = None,
-        split_fractions: tuple[float, float, float] = DEFAULT_FRACTIONS,
+        split_fractions: tuple[float, float, float] | None = None,
         seed: int = 0,
         cache_sets: int = 64,
     ):
@@ -107,20 +107,15 @@ class _StoreDataset(torch.utils.data.Dataset):
                     raise ContactArtError(f"no episodes of category {c!r} in {self.path} at {index.ref}: record "
                                           f"them with `contactart record {self.path} --category {c}`")
         wanted = set(categories) if categories is not None else set(self.categories)
-        # Pad P and J per category to the largest instance of the category at this snapshot (all splits).
-        self.max_parts = {c: max(e.n_links for e in index.episodes if e.category == c) for c in present}
+        # P is the category's slot count (conventions.slots); J pads to the category's largest instance at this
+        # snapshot (all splits).
+        self.max_parts = {c: len(slot_names(c)) for c in present}
         self.max_joints = {c: max(e.n_joints for e in index.episodes if e.category == c) for c in present}
-        if split_file is not None:
-            chosen = read_split_file(split_file)
-            if split not in chosen:
-                raise ContactArtError(f"split file {split_file} has no split {split!r} (has {', '.join(chosen)})")
-            allowed = set(chosen[split])
-            named = {a: name for name, ids in chosen.items() for a in ids}
-            self.split_of = {e.asset_id: named.get(e.asset_id, "-") for e in index.episodes}
-            keep = lambda a: a in allowed  # noqa: E731
-        else:
-            self.split_of = {e.asset_id: split_of(index.split_seed, e.asset_id, split_fractions) for e in index.episodes}
-            keep = lambda a: split == "all" or self.split_of[a] == split  # noqa: E731
+        # The split file if given, else the split stored with the dataset, else (older stores) the hash split.
+        if split_file is not None and split not in (chosen := read_split_file(split_file)):
+            raise ContactArtError(f"split file {split_file} has no split {split!r} (has {', '.join(chosen)})")
+        self.split_of = resolve_splits(index, split_file=split_file, fractions=split_fractions)
+        keep = lambda a: (split == "all" and split_file is None) or self.split_of[a] == split  # noqa: E731
         self.split = split
         self.episode_indices = [k for k, e in enumerate(index.episodes) if e.category in wanted and keep(e.asset_id)]
         self.instances = sorted({index.episodes[k].asset_id for k in self.episode_indices})
@@ -178,7 +173,7 @@ class _StoreDataset(torch.utils.data.Dataset):
         e = self.index.episodes[k]
         arrays = self._label_set(k, view)
         P, J = self.max_parts[e.category], self.max_joints[e.category]
-        L, Jn = e.n_links, e.n_joints
+        Jn = e.n_joints
         s: dict[str, Any] = {}
         if with_points:
             s["points"] = arrays["points"][t]
@@ -194,16 +189,30 @@ class _StoreDataset(torch.utils.data.Dataset):
             out[:axis_len] = x
             return out
 
-        rot = arrays["part_rot"][t]
-        s["part_rot"] = pad(rot, P, L)
-        s["part_rot6d"] = pad(rot6d(rot), P, L)
-        s["part_trans"] = pad(arrays["part_trans"][t], P, L)
-        s["part_scale"] = pad(arrays["part_scale"][t], P, L)
-        s["part_extents"] = pad(e.box_extents.astype(np.float32), P, L)
-        s["box_center"] = pad(e.box_center.astype(np.float32), P, L)
-        s["nocs_center"] = pad(e.nocs_center.astype(np.float32), P, L)
-        s["boxes"] = pad(arrays["boxes"][t], P, L)
-        s["part_valid"] = pad(arrays["part_valid"], P, L)
+        # Per-part keys in slot order: link l fills slot e.link_slots[l]; empty slots stay zero, slot_valid False.
+        slot, link = e.link_slots[e.link_slots >= 0], np.flatnonzero(e.link_slots >= 0)
+
+        def by_slot(x: np.ndarray) -> np.ndarray:
+            out = np.zeros((P, *x.shape[1:]), dtype=x.dtype)
+            out[slot] = x[link]
+            return out
+
+        if with_points:
+            s["seg_slot"] = seg_to_slot(s["seg"], e.link_slots)
+            n = int(s["n_valid"])
+            s["slot_visible"] = np.isin(np.arange(P) + SEG_FIRST_PART, s["seg_slot"][:n])
+        s["part_rot"] = by_slot(arrays["part_rot"][t])
+        s["part_trans"] = by_slot(arrays["part_trans"][t])
+        s["part_scale"] = by_slot(arrays["part_scale"][t])
+        s["part_extents"] = by_slot(e.box_extents.astype(np.float32))
+        s["box_center"] = by_slot(e.box_center.astype(np.float32))
+        s["nocs_center"] = by_slot(e.nocs_center.astype(np.float32))
+        s["boxes"] = by_slot(arrays["boxes"][t])
+        s["slot_valid"] = by_slot(arrays["part_valid"].astype(bool))
+        set_pose_targets(s)
+        s.update(_joint_keys(e, by_slot, arrays["part_rot"][t], arrays["part_trans"][t], arrays["qpos"][t],
+                             e.extrinsics[view]))
+        s["crop"] = arrays["crop"][t].astype(np.int64)
         s["qpos"] = pad(arrays["qpos"][t], J, Jn)
         s["joint_valid"] = pad(np.ones(Jn, bool), J, Jn)
         s["hand_pose"] = arrays["hand_pose"][t]
@@ -232,6 +241,24 @@ class _StoreDataset(torch.utils.data.Dataset):
         if kw.get("num_workers", 0) > 0 and "multiprocessing_context" not in kw:
             kw["multiprocessing_context"] = "forkserver" if icechunk_runtime_live() else "fork"
         return torch.utils.data.DataLoader(self, **kw)
+
+
+def _joint_keys(e, by_slot: Callable, link_rot: np.ndarray, link_trans: np.ndarray, qpos: np.ndarray,
+                extrinsics: np.ndarray) -> dict[str, np.ndarray]:
+    """Per slot, the joint that moves the part, in the camera frame of this frame: its axis turns with the
+    parent part (`part_rot` of the parent link, or the camera extrinsics for the object root)."""
+    j = e.joints
+    R_parent = np.where((j.parent >= 0)[:, None, None], link_rot[np.maximum(j.parent, 0)].astype(np.float64),
+                        extrinsics[:3, :3])
+    t_parent = np.where((j.parent >= 0)[:, None], link_trans[np.maximum(j.parent, 0)].astype(np.float64),
+                        extrinsics[:3, 3])
+    moving = j.kind != JOINT_NONE
+    axis = np.where(moving[:, None], (R_parent @ j.axis[..., None])[..., 0], 0.0)
+    pivot = np.where(moving[:, None], (R_parent @ j.origin[..., None])[..., 0] + t_parent, 0.0)
+    q = np.where(j.qpos_index >= 0, qpos[np.maximum(j.qpos_index, 0)].astype(np.float64) - j.rest, 0.0)
+    return {"joint_type": by_slot(j.kind), "joint_axis": by_slot(axis.astype(np.float32)),
+            "joint_pivot": by_slot(pivot.astype(np.float32)), "joint_state": by_slot(q.astype(np.float32)),
+            "joint_limits": by_slot(j.limits.astype(np.float32))}
 
 
 def _to_tensors(s: dict[str, Any]) -> dict[str, Any]:
@@ -338,6 +365,14 @@ class SequenceDataset(PointCloudDataset):
         n = self.index.episodes[k].n_frames
         frames = np.clip(t + self.window, 0, n - 1)
         steps = [self._frame(k, str(v), int(f), with_points=True) for f in frames]
+        if self.transform is not None:
+            # One augmentation for the whole window: every step gets a generator in the same state, and turns
+            # about the anchor frame's centroid, so the window moves as one rigid scene.
+            anchor = int(np.flatnonzero(self.window == 0)[0]) if (self.window == 0).any() else 0
+            center = steps[anchor]["points"].astype(np.float64).mean(0)
+            for st in steps:
+                st["_center"] = center
+            steps = [self.transform(st, self._rng(idx)) for st in steps]
         if self._images_for:
             ep = self._episode(k)
             for f, st in zip(frames, steps, strict=True):
@@ -362,8 +397,7 @@ def collate(batch: list[dict[str, Any]]) -> dict[str, Any]:
             continue
         axis = None
         if key in PER_PART or key in PER_JOINT:
-            axis = vals[0].dim() - {"part_rot": 3, "boxes": 3, "part_rot6d": 2, "part_trans": 2,
-                                    "part_extents": 2, "box_center": 2, "nocs_center": 2}.get(key, 1)
+            axis = vals[0].dim() - 1 - PER_PART.get(key, 0)
         if axis is not None and len({v.shape[axis] for v in vals}) > 1:
             n = max(v.shape[axis] for v in vals)
             padded = []

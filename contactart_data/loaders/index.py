@@ -13,6 +13,8 @@ import numpy as np
 
 from contactart_data.conventions.labelsets import parse_set_name, pointcloud_set_name
 from contactart_data.conventions.seeds import stable_unit
+from contactart_data.conventions.slots import link_slot_table
+from contactart_data.conventions.splits import assign_by_category, check_fractions, read_splits_attr
 from contactart_data.errors import ContactArtError
 
 SPLITS = ("train", "val", "test")
@@ -63,6 +65,47 @@ def read_split_file(path: str | os.PathLike) -> dict[str, list[str]]:
     return {k: [str(a) for a in v] for k, v in data.items()}
 
 
+JOINT_NONE, JOINT_REVOLUTE, JOINT_PRISMATIC = 0, 1, 2  # `joint_type` codes (continuous counts as revolute)
+
+
+@dataclass
+class LinkJoints:
+    """Per link (`link_names` order): the joint that moves it, from the asset metadata, in the object's rest
+    frame. Limits and state are relative to the joint's rest value, so state 0 is the rest (NOCS) pose."""
+
+    kind: np.ndarray  # [L] int64: JOINT_NONE (fixed, or no part), JOINT_REVOLUTE, JOINT_PRISMATIC
+    axis: np.ndarray  # [L, 3] unit axis, rest frame (zeros for JOINT_NONE)
+    origin: np.ndarray  # [L, 3] a point on the axis, rest frame (m)
+    limits: np.ndarray  # [L, 2] (lower, upper) - rest (rad or m); zeros when unlimited or JOINT_NONE
+    rest: np.ndarray  # [L] the joint value at rest
+    qpos_index: np.ndarray  # [L] int64: column of the joint in sim/qpos (`joint_names`), -1 for none
+    parent: np.ndarray  # [L] int64: link index of the parent link, -1 for the object root (the world)
+
+
+def link_joints(meta: dict, links: list[str], joint_names: list[str]) -> LinkJoints:
+    """The `LinkJoints` of an episode's links from its asset metadata."""
+    L = len(links)
+    out = LinkJoints(np.zeros(L, np.int64), np.zeros((L, 3)), np.zeros((L, 3)), np.zeros((L, 2)), np.zeros(L),
+                     np.full(L, -1, np.int64), np.full(L, -1, np.int64))
+    parts = {p["link"]: p for p in meta["parts"]}
+    for i, name in enumerate(links):
+        joint = (parts.get(name) or {}).get("joint")
+        if not joint:
+            continue
+        out.parent[i] = links.index(joint["parent"]) if joint.get("parent") in links else -1
+        if joint["type"] not in ("revolute", "continuous", "prismatic"):
+            continue
+        out.kind[i] = JOINT_PRISMATIC if joint["type"] == "prismatic" else JOINT_REVOLUTE
+        axis = np.asarray(joint["axis"], dtype=np.float64)
+        out.axis[i] = axis / np.linalg.norm(axis)
+        out.origin[i] = joint["origin"]
+        out.rest[i] = float(joint.get("rest") or 0.0)
+        if joint.get("limits"):
+            out.limits[i] = np.asarray(joint["limits"], dtype=np.float64) - out.rest[i]
+        out.qpos_index[i] = joint_names.index(joint["name"]) if joint["name"] in joint_names else -1
+    return out
+
+
 @dataclass
 class EpisodeIndex:
     """What a loader needs of one episode, read once: ids, sizes, per-part statics, per-view camera."""
@@ -78,6 +121,8 @@ class EpisodeIndex:
     box_extents: np.ndarray  # [L, 3]
     nocs_center: np.ndarray  # [L, 3]
     hand_shape: np.ndarray  # [10]
+    link_slots: np.ndarray  # [L] int64: slot of each link (conventions.slots), -1 for a link that is no part
+    joints: LinkJoints  # the joint that moves each link, in the rest frame
     intrinsics: dict[str, np.ndarray] = field(default_factory=dict)  # view -> [3, 3]
     extrinsics: dict[str, np.ndarray] = field(default_factory=dict)  # view -> [4, 4]
     image_keys: dict[str, list[str]] = field(default_factory=dict)  # view -> arrays present
@@ -95,6 +140,9 @@ class StoreIndex:
     episodes: list[EpisodeIndex]
     label_sets: dict[tuple[int, str], str]  # (episode index, view) -> label set name
     hand_model: dict | None = None  # identity of the store's hand model (`Dataset.hand_model`)
+    # The stored split (root attribute `splits`) of every instance of `episodes`, None for a store without one.
+    splits: dict[str, str] | None = None
+    split_rule: tuple[str, tuple[float, float, float]] | None = None  # (rule, fractions) of `splits`
 
 
 def set_name(depth: str, points: int, threshold: float, view: str) -> str:
@@ -127,8 +175,12 @@ def build_index(path: str, version: str | None, set_name_of: Any, need_labels: b
                 be[i] = parts[name]["box"]["extents"]
                 nc[i] = parts[name]["nocs"]["center"]
         shape = np.asarray(ep["sim/hand_shape"], dtype=np.float32)
+        try:
+            slots = link_slot_table(links, meta)
+        except ContactArtError as exc:
+            raise ContactArtError(f"episode {eid} of {path}: {exc}") from None
         e = EpisodeIndex(eid, a["category"], a["asset_id"], int(a["n_frames"]), views, L, len(a["joint_names"]),
-                         bc, be, nc, shape)
+                         bc, be, nc, shape, slots, link_joints(meta, links, list(a["joint_names"])))
         k = len(episodes)
         for v in views:
             va = ep.view_attrs(v)
@@ -140,8 +192,53 @@ def build_index(path: str, version: str | None, set_name_of: Any, need_labels: b
                 raise _missing_labels(path, eid, name)
             sets[(k, v)] = name
         episodes.append(e)
+    splits, rule = _stored_splits(ds.attrs.get("splits"), episodes)
     return StoreIndex(str(path), ds.snapshot_id, ds.ref, int(ds.attrs.get("split_seed", 0)), ds.categories,
-                      episodes, sets, dict(ds.hand_model) if ds.hand_model else None)
+                      episodes, sets, dict(ds.hand_model) if ds.hand_model else None, splits, rule)
+
+
+def _stored_splits(
+    attr: dict | None, episodes: list[EpisodeIndex]
+) -> tuple[dict[str, str] | None, tuple[str, tuple[float, float, float]] | None]:
+    """The stored assignment of the episodes' instances, flat. An instance it lacks (an asset added by an older
+    contactart_data) gets the split the next asset-adding commit would store for it alone, by the same rule."""
+    if attr is None:
+        return None, None
+    assigned, seed, fractions = read_splits_attr(attr)
+    known = {a for ids in assigned.values() for a in ids}
+    missing: dict[str, set[str]] = {}
+    for e in episodes:
+        if e.asset_id not in known:
+            missing.setdefault(e.category, set()).add(e.asset_id)
+    assigned = assign_by_category(assigned, missing, seed, fractions)
+    return {a: s for ids in assigned.values() for a, s in ids.items()}, (str(attr["rule"]), fractions)
+
+
+def resolve_splits(
+    index: StoreIndex, split_file: str | os.PathLike | None = None,
+    fractions: tuple[float, float, float] | None = None,
+) -> dict[str, str]:
+    """The split of every instance (asset id) of `index.episodes`, from the first that applies:
+
+    - `split_file` (`read_split_file`): its split names; "-" for an instance it does not list;
+    - the split stored with the dataset (root attribute `splits`, conventions.splits), read at the index's
+      snapshot; `fractions`, if given, must be the stored ones (another split would move instances as the
+      dataset grows: pass a split file instead);
+    - a store without a stored split: today's hash `split_of(split_seed, id, fractions or DEFAULT_FRACTIONS)`."""
+    ids = sorted({e.asset_id for e in index.episodes})
+    if split_file is not None:
+        named = {a: name for name, listed in read_split_file(split_file).items() for a in listed}
+        return {a: named.get(a, "-") for a in ids}
+    if index.splits is None or index.split_rule is None:
+        f = DEFAULT_FRACTIONS if fractions is None else tuple(fractions)
+        return {a: split_of(index.split_seed, a, f) for a in ids}  # type: ignore[arg-type]
+    rule, stored = index.split_rule
+    if fractions is not None and check_fractions(fractions) != stored:
+        raise ContactArtError(
+            f"{index.path} stores its split ({rule}, fractions {'/'.join(f'{f:g}' for f in stored)}); "
+            f"split_fractions {tuple(fractions)} applies only to stores without one: pass a split file instead"
+        )
+    return {a: index.splits[a] for a in ids}
 
 
 def _missing_labels(path: str, eid: str, name: str) -> ContactArtError:

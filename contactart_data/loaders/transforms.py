@@ -15,6 +15,7 @@ import numpy as np
 from contactart_data.conventions.frames import axis_angle_to_matrix
 from contactart_data.errors import ContactArtError
 from contactart_data.hand.rotations import axis_angle_to_matrix_np, matrix_to_axis_angle_np
+from contactart_data.loaders.targets import set_pose_targets
 
 Sample = dict[str, Any]
 
@@ -79,9 +80,12 @@ class Dropout:
 
 
 class RotateUp:
-    """Rotate the scene about the world up axis (`up`, in the camera frame) through the cloud's centroid, by an
-    angle uniform in [-max_angle, max_angle] rad: points, part poses, boxes and the hand move together. NOCS,
-    scales and qpos are invariant; `intrinsics` and `pixel` no longer describe the rotated points."""
+    """Rotate the scene about the world up axis (`up`, in the camera frame) through the cloud's centroid (or the
+    sample's `_center`, which SequenceDataset sets to its anchor frame's centroid so a window turns as one), by an
+    angle uniform in [-max_angle, max_angle] rad: points, part poses, boxes, joint axes and pivots and the hand
+    move together, and the pose targets (`part_rot6d`, `part_nocs_trans`, `part_center`) are recomputed from the
+    moved poses. NOCS, scales, `nocs_box`, joint states and qpos are invariant; `intrinsics`, `extrinsics`,
+    `pixel` and `crop` no longer describe the rotated points."""
 
     def __init__(self, max_angle: float = np.pi):
         self.max_angle = max_angle
@@ -90,16 +94,25 @@ class RotateUp:
         """Rotate points and GT consistently."""
         angle = rng.uniform(-self.max_angle, self.max_angle)
         R = axis_angle_to_matrix(sample["up"], angle)
-        c = sample["points"].astype(np.float64).mean(0)
+        c = np.asarray(sample.get("_center", sample["points"].astype(np.float64).mean(0)), dtype=np.float64)
+        valid = sample["slot_valid"]
 
-        def move(p: np.ndarray) -> np.ndarray:
-            return ((p.astype(np.float64) - c) @ R.T + c).astype(np.float32)
+        def move(p: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
+            out = (p.astype(np.float64) - c) @ R.T + c
+            if keep is not None:  # padded slots stay zero
+                out = np.where(keep.reshape(keep.shape + (1,) * (out.ndim - keep.ndim)), out, 0.0)
+            return out.astype(np.float32)
 
         sample["points"] = move(sample["points"])
-        sample["part_rot"] = (R @ sample["part_rot"].astype(np.float64)).astype(np.float32)
-        sample["part_trans"] = move(sample["part_trans"])
-        sample["boxes"] = move(sample["boxes"])
+        sample["part_rot"] = np.where(valid[:, None, None], R @ sample["part_rot"].astype(np.float64), 0.0
+                                      ).astype(np.float32)
+        sample["part_trans"] = move(sample["part_trans"], valid)
+        sample["boxes"] = move(sample["boxes"], valid)
+        moving = sample["joint_type"] != 0
+        sample["joint_axis"] = (sample["joint_axis"].astype(np.float64) @ R.T).astype(np.float32)
+        sample["joint_pivot"] = move(sample["joint_pivot"], moving)
         sample["hand_joints"] = move(sample["hand_joints"])
+        set_pose_targets(sample)
         # MANO: x = Rg (v - J0) + J0 + t, so rotating x gives Rg' = R Rg and t' = R (J0 + t - c) + c - J0.
         j0 = rest_wrist(sample)
         pose = sample["hand_pose"].astype(np.float64).copy()

@@ -18,12 +18,12 @@ from typing import Any
 
 import numpy as np
 
+from contactart_data.conventions.slots import SEG_BACKGROUND, SEG_FIRST_PART, SEG_HAND
 from contactart_data.errors import ContactArtError
 from contactart_data.render.cameras import Camera
 from contactart_data.render.stereo import ActiveStereoSensor, StereoConfig
 
 SHADERS = ("minimal", "default", "rt")
-BACKGROUND_LABEL, HAND_LABEL, FIRST_PART_LABEL = 0, 1, 2
 _HIDDEN = (0.0, 0.0, -1000.0)
 RENDER_SLEEP_SHARE = 0.7  # of the expected render time, slept while a writer thread has work
 
@@ -68,12 +68,12 @@ def label_map(link_names: list[str], meta: dict[str, Any]) -> dict[str, dict[str
     """Segmentation label -> what it is: 0 background (incl. table), 1 hand, 2+i link i of link_names."""
     roles = {p["link"]: p for p in meta.get("parts", [])}
     out: dict[str, dict[str, Any]] = {
-        str(BACKGROUND_LABEL): {"kind": "background"},
-        str(HAND_LABEL): {"kind": "hand"},
+        str(SEG_BACKGROUND): {"kind": "background"},
+        str(SEG_HAND): {"kind": "hand"},
     }
     for i, name in enumerate(link_names):
         part = roles.get(name, {})
-        out[str(FIRST_PART_LABEL + i)] = {
+        out[str(SEG_FIRST_PART + i)] = {
             "kind": "part",
             "link": name,
             "link_index": i,
@@ -221,8 +221,8 @@ class EpisodeScene:
         scene.ambient_light = [0.3, 0.3, 0.3]
 
         # Segmentation: SAPIEN's per-entity id (channel 1) -> our label.
-        ids = {e.per_scene_id: FIRST_PART_LABEL + i for i, e in enumerate(self.links)}
-        ids.update({e.per_scene_id: HAND_LABEL for e in self.hands})
+        ids = {e.per_scene_id: SEG_FIRST_PART + i for i, e in enumerate(self.links)}
+        ids.update({e.per_scene_id: SEG_HAND for e in self.hands})
         self._lut = np.zeros(max(ids) + 2 if ids else 2, dtype=np.int16)
         for sid, label in ids.items():
             self._lut[sid] = label

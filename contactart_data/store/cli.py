@@ -51,7 +51,7 @@ def init_cmd(path: str, categories: str, split_seed: int, description: str) -> N
 @_at
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
 def info_cmd(path: str, at: str | None, as_json: bool) -> None:
-    """Summarise a dataset: categories, episodes, frames, views, size and versions.
+    """Summarise a dataset: categories, episodes, frames, views, splits, size and versions.
 
     \b
     Examples:
@@ -73,6 +73,9 @@ def info_cmd(path: str, at: str | None, as_json: bool) -> None:
     table.add_row("views", str(info["views"]))
     reasons = ", ".join(f"{k}: {v}" for k, v in sorted(info["qa_reasons"].items()))
     table.add_row("QA failed", f"{info['qa_failed']}" + (f" ({reasons})" if reasons else ""))
+    splits = ", ".join(f"{c}: {n['train']}/{n['val']}/{n['test']}" for c, n in info["splits_per_category"].items())
+    rule = "stored" if info["split_rule"] != "hash" else "hash of split_seed, not stored"
+    table.add_row("splits", f"train/val/test instances: {splits or '-'} ({rule})")
     hand = info["hand_model"]
     table.add_row("hand model", f"{hand['name']} ({hand['sha256'][:12]})" if hand else "-")
     table.add_row("size on disk", _size(info["size_bytes"]) + " (all versions)")

@@ -27,7 +27,16 @@ from zarr.codecs import BloscCodec
 
 from contactart_data._version import __version__
 from contactart_data.conventions.categories import CATEGORIES, check_category
-from contactart_data.errors import MissingArrayError, SchemaError, StoreError
+from contactart_data.conventions.splits import (
+    FRACTIONS,
+    HASH_FRACTIONS,
+    assign_by_category,
+    hash_split,
+    read_splits_attr,
+    split_counts,
+    splits_attr,
+)
+from contactart_data.errors import ContactArtError, MissingArrayError, SchemaError, StoreError
 from contactart_data.store.schema import (
     SCHEMA_VERSION,
     ArraySpec,
@@ -117,10 +126,20 @@ def _is_image(shape: tuple[int, ...]) -> bool:
     return len(shape) >= _IMAGE_NDIM and shape[0] > 0 and int(np.prod(shape[1:])) >= 4096
 
 
+# Point-cloud label sets are decoded whole by the loaders: one chunk per array per set, up to this many values
+# (16 MiB of float32) per chunk along T; a set then reads in one chunk per array, not one per array and frame
+# (docs/format.md, "Chunking and compression").
+SET_CHUNK_VALUES = 1 << 22
+
+
 def chunk_layout(
-    shape: tuple[int, ...], per_frame: bool = False
+    shape: tuple[int, ...], per_frame: bool = False, per_set: bool = False
 ) -> tuple[tuple[int, ...], tuple[int, ...] | None]:
-    """(chunks, shards) used to store an array of this shape; `per_frame` chunks any [T, ...] array by frame."""
+    """(chunks, shards) used to store an array of this shape; `per_frame` chunks any [T, ...] array by frame;
+    `per_set` stores the whole array in one chunk (images included), split along T only beyond SET_CHUNK_VALUES."""
+    if per_set and shape:
+        frames = min(shape[0], max(1, SET_CHUNK_VALUES // max(1, int(np.prod(shape[1:])))))
+        return tuple(max(1, s) for s in (frames, *shape[1:])), None
     if _is_image(shape) or (per_frame and len(shape) >= 2 and shape[0] > 0):
         return (1, *shape[1:]), (min(shape[0], FRAMES_PER_SHARD), *shape[1:])
     return tuple(max(1, s) for s in shape), None
@@ -449,7 +468,7 @@ class Dataset:
         return sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
 
     def info(self) -> dict[str, Any]:
-        """A summary: categories, episodes, frames, views, QA, size and versions."""
+        """A summary: categories, episodes, frames, views, QA, split counts, size and versions."""
         per_category: dict[str, int] = {}
         qa_reasons: dict[str, int] = {}
         frames = views = failed = 0
@@ -474,6 +493,7 @@ class Dataset:
             "qa_failed": failed,
             "qa_reasons": qa_reasons,
             "hand_model": self.hand_model,
+            **_split_summary(self),
             "size_bytes": self.size_bytes(),
             "tags": self.tags(),
             "snapshots": len(self.log()),
@@ -535,6 +555,26 @@ class Dataset:
         batch.commit(message)
 
 
+def _split_summary(ds: Dataset) -> dict[str, Any]:
+    """`split_rule` and `splits_per_category` ({category: {"train": n, "val": n, "test": n}}) of `ds.info()`: the
+    stored assignment, or for a store without one the hash split the loaders use by default."""
+    current = ds.attrs.get("splits")
+    if current is not None:
+        try:
+            assigned, _, fractions = read_splits_attr(current)
+        except ContactArtError as exc:
+            raise StoreError(f"{ds.path}: {exc}") from None
+        per_category = {c: split_counts(ids) for c, ids in sorted(assigned.items())}
+        return {"split_rule": current["rule"], "split_fractions": list(fractions), "splits_per_category": per_category}
+    by_category: dict[str, dict[str, str]] = {}
+    seed = int(ds.attrs.get("split_seed", 0))
+    for asset_id in ds.asset_ids():
+        category = ds.asset_meta(asset_id).get("category", "?")
+        by_category.setdefault(category, {})[asset_id] = hash_split(seed, asset_id)
+    per_category = {c: split_counts(ids) for c, ids in sorted(by_category.items())}
+    return {"split_rule": "hash", "split_fractions": list(HASH_FRACTIONS), "splits_per_category": per_category}
+
+
 class WriteBatch:
     """Episodes and views added to one writable session, committed together."""
 
@@ -543,6 +583,7 @@ class WriteBatch:
         self.session = session
         self.root = zarr.open_group(session.store, mode="r+")
         self.added: list[str] = []
+        self.new_assets: dict[str, str] = {}  # asset id -> category, of the assets this batch adds
         self.snapshot_id: str | None = None
 
     def has_episode(self, episode_id: str) -> bool:
@@ -573,12 +614,12 @@ class WriteBatch:
 
     def _write_group(
         self, where: str, spec: GroupSpec, attrs: dict[str, Any], arrays: dict[str, Any], dims: dict[str, int],
-        per_frame: bool = False,
+        per_frame: bool = False, per_set: bool = False,
     ) -> None:
         # Every array is checked before the group is created, so a bad array leaves nothing behind.
         prepared = _prepare_group(spec.arrays, arrays, where, dims)
         group = self.root.create_group(where)
-        _write_arrays(group, prepared, per_frame)
+        _write_arrays(group, prepared, per_frame, per_set)
         group.attrs.update(attrs)
 
     def add_asset(self, asset_id: str, folder: str | os.PathLike, meta: dict[str, Any]) -> bool:
@@ -586,12 +627,15 @@ class WriteBatch:
         _check_name("asset", asset_id)
         if asset_id in self.root["assets"]:
             return False
+        if not isinstance(meta.get("category"), str):
+            raise StoreError(f"asset {asset_id}: its metadata names no category (needed for its split)")
         blob = pack_folder(Path(folder))
         group = self.root.create_group(f"assets/{asset_id}")
         arr = np.frombuffer(blob, dtype=np.uint8)
         group.create_array("bundle", shape=arr.shape, dtype=arr.dtype, chunks=(max(1, arr.size),),
                            compressors=[compressor(arr.dtype)], fill_value=0)[...] = arr
         group.attrs.update({"meta": meta, "sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob)})
+        self.new_assets[asset_id] = meta["category"]  # its split is assigned at commit (`_assign_splits`)
         return True
 
     def add_view(self, episode_id: str, view: str, attrs: dict[str, Any], arrays: dict[str, Any]) -> bool:
@@ -619,9 +663,10 @@ class WriteBatch:
         if kind not in specs or not specs[kind].path.endswith("/labels/{labelset}"):
             raise SchemaError(f"{where}: unknown label kind {kind!r}")
         check_attrs(attrs, specs[kind].attrs_schema, where)
-        # Point clouds are read one (view, frame) sample at a time by the loaders: chunk them by frame.
+        # Point clouds are written once, whole, and the loaders decode a whole set on its first sample: one chunk
+        # per array per set (stores written per frame by earlier versions read the same; docs/format.md).
         self._write_group(where, specs[kind], attrs, arrays, {"T": int(group.attrs["n_frames"])},
-                          per_frame=kind == "pointcloud")
+                          per_set=kind == "pointcloud")
         return True
 
     def commit(self, message: str) -> str | None:
@@ -629,6 +674,8 @@ class WriteBatch:
         if not self.session.has_uncommitted_changes:
             return None
         with _CommitLock(self.dataset.path):
+            if self.new_assets:
+                self._assign_splits()
             for attempt in range(5):
                 try:
                     self.snapshot_id = self.session.commit(message, rebase_with=icechunk.ConflictDetector())
@@ -640,6 +687,46 @@ class WriteBatch:
                         f"another writer added the same episodes meanwhile ({_first_line(exc)}); re-run to resume"
                     ) from exc
         raise StoreError(f"could not commit to {self.dataset.path} after 5 attempts")
+
+    def _assign_splits(self) -> None:
+        """Under the commit lock: bring the session to the branch tip, then extend the root attribute `splits`
+        (conventions.splits) by every stored asset it does not assign yet, this batch's included.
+
+        Rebasing first keeps both writers' assignments: two batches that each rewrote the root attributes from
+        their parent snapshot conflict on rebase (tried: the second commit failed, "1 conflicts found"), and a
+        solver that resolved it would keep one writer's dict. At the tip, under the lock, the attribute read here
+        is the newest, and no other commit lands before this one."""
+        repo = self.dataset._repo
+        if repo.lookup_branch(BRANCH) != self.session.snapshot_id:
+            try:
+                self.session.rebase(icechunk.ConflictDetector())
+            except icechunk.RebaseFailedError as exc:
+                raise StoreError(
+                    f"another writer added the same assets meanwhile ({_first_line(exc)}); re-run to resume"
+                ) from exc
+        root = zarr.open_group(self.session.store, mode="r+")
+        attrs = root.attrs.asdict()
+        stored = sorted(root["assets"].group_keys())
+        current = attrs.get("splits")
+        if current is None:
+            if any(a not in self.new_assets for a in stored):
+                return  # assets stored before splits were: that store keeps the hash split (docs/loaders.md)
+            assigned, seed, fractions = {}, int(attrs.get("split_seed", 0)), FRACTIONS
+        else:
+            try:
+                assigned, seed, fractions = read_splits_attr(current)
+            except ContactArtError as exc:
+                raise StoreError(f"{self.dataset.path}: {exc}") from None
+        known = {a for ids in assigned.values() for a in ids}
+        new: dict[str, list[str]] = {}
+        for asset_id in stored:
+            if asset_id not in known:  # this batch's, or one an older contactart_data added to this store
+                category = self.new_assets.get(asset_id) or dict(root[f"assets/{asset_id}"].attrs)["meta"].get("category")
+                if isinstance(category, str):
+                    new.setdefault(category, []).append(asset_id)
+        attrs["splits"] = splits_attr(assign_by_category(assigned, new, seed, fractions), seed, fractions)
+        check_attrs(attrs, "root_attrs.schema.json", "/")
+        root.attrs["splits"] = attrs["splits"]
 
 
 def pack_folder(folder: Path) -> bytes:
@@ -669,9 +756,11 @@ def _prepare_group(
     return {name: prepare_array(specs[name], arrays[name], dims, f"{where}/{name}") for name in sorted(arrays)}
 
 
-def _write_arrays(group: zarr.Group, arrays: dict[str, np.ndarray], per_frame: bool = False) -> None:
+def _write_arrays(
+    group: zarr.Group, arrays: dict[str, np.ndarray], per_frame: bool = False, per_set: bool = False
+) -> None:
     for name, arr in arrays.items():
-        chunks, shards = chunk_layout(arr.shape, per_frame)
+        chunks, shards = chunk_layout(arr.shape, per_frame, per_set)
         out = group.create_array(
             name,
             shape=arr.shape,
