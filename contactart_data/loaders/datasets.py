@@ -14,10 +14,10 @@ import numpy as np
 import torch
 
 from contactart_data.conventions.slots import SEG_FIRST_PART, seg_to_slot, slot_names
+from contactart_data.conventions.splits import SPLITS
 from contactart_data.errors import ContactArtError
 from contactart_data.loaders.index import (
     JOINT_NONE,
-    SPLITS,
     StoreIndex,
     build_index_safely,
     icechunk_runtime_live,

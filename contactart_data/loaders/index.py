@@ -12,13 +12,19 @@ from typing import Any
 import numpy as np
 
 from contactart_data.conventions.labelsets import parse_set_name, pointcloud_set_name
-from contactart_data.conventions.seeds import stable_unit
 from contactart_data.conventions.slots import link_slot_table
-from contactart_data.conventions.splits import assign_by_category, check_fractions, read_splits_attr
+from contactart_data.conventions.splits import (
+    HASH_FRACTIONS,
+    assign_by_category,
+    check_fractions,
+    hash_split,
+    read_splits_attr,
+)
 from contactart_data.errors import ContactArtError
 
-SPLITS = ("train", "val", "test")
-DEFAULT_FRACTIONS = (0.8, 0.1, 0.1)
+DEFAULT_FRACTIONS = HASH_FRACTIONS  # the hash split of stores written before splits were stored
+# train, val or test for one instance of such a store; depends only on (seed, asset id) (conventions.splits).
+split_of = hash_split
 
 
 def icechunk_runtime_live() -> bool:
@@ -35,17 +41,6 @@ def icechunk_runtime_live() -> bool:
         except OSError:
             continue
     return False
-
-
-def split_of(split_seed: int, asset_id: str, fractions: tuple[float, float, float] = DEFAULT_FRACTIONS) -> str:
-    """train, val or test for one instance; depends only on (seed, asset id), so appending never moves one."""
-    u = stable_unit(int(split_seed), asset_id)
-    total = float(sum(fractions))
-    edges = np.cumsum(np.asarray(fractions, dtype=np.float64) / total)
-    for name, edge in zip(SPLITS, edges, strict=True):
-        if u < edge:
-            return name
-    return SPLITS[-1]
 
 
 def read_split_file(path: str | os.PathLike) -> dict[str, list[str]]:
