@@ -22,7 +22,9 @@ TINY = {
     "seed": 0,
     "assets": {"categories": ["laptop"], "instances": 1},
     "record": {"operator": "scripted", "episodes_per_instance": 3, "fps": 5},
-    "render": {"views": 1, "width": 64, "height": 48, "stereo": "none"},
+    # 4 views: render + label after the record stage last long enough (seconds) for the SIGINT test to land in
+    # them; with 1 view at 64x48 the run once finished between two polls of a fresh-clone CI run.
+    "render": {"views": 4, "width": 96, "height": 72, "stereo": "none"},
     "label": {"threshold": 0.005, "points": 128, "depth": "clean", "surface_samples": 4096},
     "tag": "v1",
 }
@@ -65,7 +67,8 @@ def test_run_resumes_after_sigint(tmp_path):
                             stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
     while len(_episodes(out)) < 3 and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)  # after the record stage, during render or label
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err  # interrupted, with the resume hint
@@ -79,7 +82,7 @@ def test_run_resumes_after_sigint(tmp_path):
     assert ds.episode_ids() == before  # same episodes, no duplicates
     assert "v1" in ds.tags()
     info = ds.info()
-    assert info["views"] == 3
+    assert info["views"] == 12  # 3 episodes x 4 views
     for eid in ds.episode_ids():
         sets = ds.episode(eid).label_sets()
         assert "object_s4096_t5mm" in sets and "pc_v0_clean_n128_t5mm" in sets
