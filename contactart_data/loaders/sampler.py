@@ -11,7 +11,7 @@ worker ends up decoding (nearly) every set. `BlockShuffleSampler` orders an epoc
    sets in every epoch and a share that fits its cache is never read again; else by `(seed, epoch)`;
 2. each stream's sets are shuffled (seeded by `(seed, epoch)`), cut into windows of `window` consecutive sets,
    and the frames of a window are shuffled;
-4. the streams are interleaved `batch_size` indices at a time, so that batch i holds samples of stream
+3. the streams are interleaved `batch_size` indices at a time, so that batch i holds samples of stream
    i % num_workers, the stream that DataLoader worker i % num_workers serves (map-style DataLoaders hand
    batches to their workers strictly round-robin, starting each epoch at worker 0).
 
@@ -28,9 +28,9 @@ two sets of different shares never meet in one batch (a mild restriction with 2 
         sampler.set_epoch(epoch)
         ...
 
-The order depends only on (the sets, seed, epoch and the arguments): the same
-arguments give the same indices in every process. Sharding across ranks (DistributedSampler) is not
-provided.
+The order depends only on the sets, `seed`, the epoch and the arguments, so it is the same in every process.
+With `shuffle=False` each stream is a contiguous run of sets in order. Sharding across ranks
+(DistributedSampler) is not provided.
 """
 
 from __future__ import annotations
