@@ -1,0 +1,233 @@
+"""Model configs: frozen dataclasses with `check()`, read from YAML (recipes/model/*.yaml) with `--set` overrides.
+
+Every field has a default here, so a YAML file names only what it changes; the YAML files carry the comments
+on which values are the paper's and which are our choices (the paper gives no number for any of them:
+../shared/paper/model-spec.md §1). `ModelConfig.to_dict()` is what a checkpoint stores.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from contactart_data.conventions.categories import CATEGORIES
+from contactart_data.conventions.labelsets import DEPTH_KINDS
+from contactart_data.errors import ContactArtError
+
+METHODS = ("contactart", "ancsh")
+BOX_SOURCES = ("category_mean", "predicted_nocs")
+
+
+class ConfigError(ContactArtError):
+    """A model config file is missing, malformed, or holds an unknown key or a bad value."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    dataset: str = "data/train5"
+    version: str | None = "v1"
+    categories: tuple[str, ...] = CATEGORIES
+    depth: str = "stereo"
+    points: int = 1024
+    threshold: float = 0.005
+    train_split: str = "train"
+    val_split: str = "val"
+    val_samples: int = 256          # val passes use the first (in sample order, evenly strided) this many
+
+    def check(self) -> DataConfig:
+        for c in self.categories:
+            if c not in CATEGORIES:
+                raise ConfigError(f"data.categories: unknown category {c!r}; known: {', '.join(CATEGORIES)}")
+        if self.depth not in DEPTH_KINDS:
+            raise ConfigError(f"data.depth must be one of {', '.join(DEPTH_KINDS)}, got {self.depth!r}")
+        if self.points < 16:
+            raise ConfigError(f"data.points must be >= 16, got {self.points}")
+        if self.val_samples < 1:
+            raise ConfigError(f"data.val_samples must be >= 1, got {self.val_samples}")
+        return self
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    # (npoint, radius in metres, nsample, mlp widths) per set abstraction; npoint null = group all.
+    # Sized for 2 CPU cores (benchmarks/model_bench.py): 0.33 M parameters, ~46 samples/s training at batch 16
+    # and ~32 ms per cloud at inference; the 0.93 M layout with 512/128/32 centres and 32 neighbours trained at
+    # ~13 samples/s and inferred in ~73 ms here.
+    sa: tuple[tuple[Any, ...], ...] = ((256, 0.05, 16, (32, 32, 64)), (64, 0.15, 16, (64, 64, 128)),
+                                       (None, 0.0, 0, (128, 256)))
+    fp: tuple[tuple[int, ...], ...] = ((256, 128), (128, 128), (128, 128))
+    head_hidden: int = 64
+    rot_hidden: int = 128
+
+    def check(self) -> NetConfig:
+        if len(self.sa) != len(self.fp):
+            raise ConfigError(f"net.sa has {len(self.sa)} layers but net.fp {len(self.fp)}; they pair up")
+        if self.sa[-1][0] is not None:
+            raise ConfigError("net.sa: the last set abstraction must group all points (npoint null)")
+        return self
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    seg: float = 1.0
+    rot: float = 1.0
+    nocs: float = 1.0
+
+    def check(self) -> LossConfig:
+        for k in ("seg", "rot", "nocs"):
+            if getattr(self, k) < 0:
+                raise ConfigError(f"loss.{k} must be >= 0, got {getattr(self, k)}")
+        return self
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    seed: int = 0
+    batch_size: int = 16
+    steps: int = 2000
+    lr: float = 1e-3
+    lr_final: float = 1e-5
+    weight_decay: float = 0.0
+    eval_every: int = 250
+    checkpoint_every: int = 250
+    threads: int = 2
+    jitter: float = 0.0              # per-point Gaussian noise (m) added to training inputs; 0 = off
+
+    def check(self) -> TrainConfig:
+        for k in ("batch_size", "steps", "eval_every", "checkpoint_every", "threads"):
+            if getattr(self, k) < 1:
+                raise ConfigError(f"train.{k} must be >= 1, got {getattr(self, k)}")
+        if not self.lr > 0 or self.lr_final < 0:
+            raise ConfigError(f"train.lr must be > 0 and train.lr_final >= 0, got {self.lr}, {self.lr_final}")
+        return self
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    box: str = "category_mean"       # canonical NOCS box of an unseen instance (model-spec §1.4): our choice
+    robust_iters: int = 2            # trimmed refits of s, T at evaluation (0 = the plain weighted fit)
+    ransac_hypotheses: int = 128     # the ANCSH baseline's RANSAC-Umeyama
+    ransac_threshold: float = 0.02   # m
+
+    def check(self) -> PoseConfig:
+        if self.box not in BOX_SOURCES:
+            raise ConfigError(f"pose.box must be one of {', '.join(BOX_SOURCES)}, got {self.box!r}")
+        if self.robust_iters < 0 or self.ransac_hypotheses < 1 or not self.ransac_threshold > 0:
+            raise ConfigError("pose.robust_iters >= 0, pose.ransac_hypotheses >= 1, pose.ransac_threshold > 0")
+        return self
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "estimator"
+    method: str = "contactart"       # contactart: seg + NOCS + 6D rotation heads; ancsh: seg + NOCS, RANSAC pose
+    runs_dir: str = "runs"
+    data: DataConfig = field(default_factory=DataConfig)
+    net: NetConfig = field(default_factory=NetConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+
+    def check(self) -> ModelConfig:
+        if self.method not in METHODS:
+            raise ConfigError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if not self.name or "/" in self.name:
+            raise ConfigError(f"name must be a non-empty folder name, got {self.name!r}")
+        for part in (self.data, self.net, self.loss, self.train, self.pose):
+            part.check()
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return _plain(dataclasses.asdict(self))
+
+    def run_dir(self, category: str) -> Path:
+        return Path(self.runs_dir) / self.name / category
+
+
+_SECTIONS = {"data": DataConfig, "net": NetConfig, "loss": LossConfig, "train": TrainConfig, "pose": PoseConfig}
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
+
+
+def _tuples(x: Any) -> Any:
+    return tuple(_tuples(v) for v in x) if isinstance(x, list) else x
+
+
+def _build(cls: type, values: dict[str, Any], where: str) -> Any:
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(names))
+    if unknown:
+        raise ConfigError(f"unknown key {where}{unknown[0]} (known: {', '.join(sorted(names))})")
+    out = {}
+    for k, v in values.items():
+        f = names[k]
+        if k in _SECTIONS and where == "":
+            if not isinstance(v, dict):
+                raise ConfigError(f"{k}: a mapping of settings, got {v!r}")
+            out[k] = _build(_SECTIONS[k], v, f"{k}.")
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else None
+        if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        out[k] = _tuples(v)
+    return cls(**out)
+
+
+def config_from_dict(values: dict[str, Any]) -> ModelConfig:
+    """A checked ModelConfig from a (YAML) mapping; unknown keys and bad values raise ConfigError."""
+    if not isinstance(values, dict):
+        raise ConfigError("a model config is a mapping")
+    try:
+        return _build(ModelConfig, values, "").check()
+    except TypeError as exc:
+        raise ConfigError(f"bad config: {exc}") from None
+
+
+def set_dotted(values: dict[str, Any], assignment: str) -> None:
+    """Apply one `key.sub=value` override (the value is YAML) to a config mapping in place."""
+    if "=" not in assignment:
+        raise ConfigError(f"--set {assignment!r}: use key.subkey=value")
+    key, raw = assignment.split("=", 1)
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise ConfigError(f"--set {assignment!r}: the value is not valid YAML") from None
+    node = values
+    parts = key.strip().split(".")
+    for part in parts[:-1]:
+        if not isinstance(node.get(part), dict):
+            node[part] = {}
+        node = node[part]
+    node[parts[-1]] = value
+
+
+def load_config(path: str | os.PathLike, overrides: list[str] | tuple[str, ...] = ()) -> ModelConfig:
+    """Read a model config YAML file and apply `--set` overrides."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"model config not found: {path}")
+    try:
+        values = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(values, dict):
+        raise ConfigError(f"{path}: a model config is a mapping")
+    values = copy.deepcopy(values)
+    for assignment in overrides:
+        set_dotted(values, assignment)
+    try:
+        return config_from_dict(values)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None

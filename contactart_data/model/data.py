@@ -1,0 +1,95 @@
+"""The samples a model trains and evaluates on, held in memory as stacked tensors.
+
+One category's split of `train5` is ~1100 point clouds of 1024 points (~40 MB as float32): read once through
+`PointCloudDataset` (~3 s at the loaders' ~370 samples/s here), then batches are index gathers, so data loading
+costs nothing next to a ~1 s training step on 2 cores (benchmarks/model_bench.py measures the ratio).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from contactart_data.conventions.labelsets import pointcloud_set_name
+from contactart_data.conventions.slots import slot_names
+from contactart_data.loaders import PointCloudDataset
+
+# The sample keys a model uses (docs/loaders.md gives shapes, frames and units).
+KEYS = ("points", "seg_slot", "nocs", "part_rot", "part_rot6d", "slot_valid", "slot_visible", "part_nocs_scale",
+        "part_nocs_trans", "nocs_box", "part_center", "boxes", "n_valid")
+IDS = ("episode_id", "instance_id", "view", "frame")
+
+
+@dataclass
+class Samples:
+    """Stacked samples of one category: `tensors[key]` has a leading axis S; `ids` the identity columns."""
+
+    category: str
+    tensors: dict[str, torch.Tensor]
+    ids: dict[str, list[Any]]
+    dataset: dict[str, Any]           # path, snapshot_id, version, split, label set, hand_model, instances
+
+    def __len__(self) -> int:
+        return len(self.tensors["points"])
+
+    def batch(self, idx: torch.Tensor | np.ndarray | list[int]) -> dict[str, torch.Tensor]:
+        idx = torch.as_tensor(idx, dtype=torch.long)
+        return {k: v[idx] for k, v in self.tensors.items()}
+
+    def subset(self, n: int) -> Samples:
+        """n samples evenly strided over the split (all when n >= len)."""
+        if n >= len(self):
+            return self
+        idx = torch.from_numpy(np.linspace(0, len(self) - 1, n).round().astype(np.int64))
+        return Samples(self.category, {k: v[idx] for k, v in self.tensors.items()},
+                       {k: [v[i] for i in idx.tolist()] for k, v in self.ids.items()}, self.dataset)
+
+
+def load_samples(path: str, category: str, split: str, *, version: str | None, depth: str = "stereo",
+                 points: int = 1024, threshold: float = 0.005, progress: bool = False) -> Samples:
+    """Read every (episode, view, frame) of `category` in `split` of the store at `path` into memory."""
+    ds = PointCloudDataset(path, split=split, version=version, categories=[category], depth=depth,
+                           points=points, threshold=threshold)
+    if len(ds) == 0:
+        from contactart_data.errors import ContactArtError
+
+        raise ContactArtError(f"{path} at {version or 'main'} has no {category} samples in split {split!r} "
+                              f"(instances per split: `contactart info {path}`)")
+    cols: dict[str, list] = {k: [] for k in KEYS}
+    ids: dict[str, list] = {k: [] for k in IDS}
+    loader = ds.dataloader(batch_size=64, shuffle=False, num_workers=0)
+    it = loader
+    if progress:
+        from rich.progress import track
+
+        it = track(loader, description=f"reading {category} {split}", total=len(loader), transient=True)
+    for batch in it:
+        for k in KEYS:
+            cols[k].append(batch[k])
+        for k in IDS:
+            v = batch[k]
+            ids[k].extend(v.tolist() if torch.is_tensor(v) else list(v))
+    tensors = {k: torch.cat(v) for k, v in cols.items()}
+    meta = {"path": str(path), "snapshot_id": ds.snapshot_id, "version": version, "split": split,
+            "label_set": pointcloud_set_name("*", depth, points, threshold), "depth": depth, "points": points, "threshold": threshold,
+            "hand_model": ds.index.hand_model, "instances": list(ds.instances),
+            "slots": list(slot_names(category))}
+    return Samples(category, tensors, ids, meta)
+
+
+def mean_nocs_box(samples: Samples) -> torch.Tensor:
+    """(P, 8, 3): the mean NOCS box corners of each slot over the distinct instances of the samples (the
+    canonical box given to unseen instances; model-spec §1.4 option c). A slot no instance has: the unit cube."""
+    boxes, valid = samples.tensors["nocs_box"], samples.tensors["slot_valid"]
+    inst = np.array(samples.ids["instance_id"])
+    _, first = np.unique(inst, return_index=True)
+    b, v = boxes[first].double(), valid[first].double()                 # one row per instance
+    n = v.sum(0)                                                         # (P,)
+    mean = (b * v[..., None, None]).sum(0) / n.clamp_min(1)[..., None, None]
+    from contactart_data.model.geometry import box_from_extents
+
+    unit = box_from_extents(torch.ones(3, dtype=torch.float64))
+    return torch.where((n > 0)[:, None, None], mean, unit).float()

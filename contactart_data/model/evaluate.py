@@ -1,0 +1,196 @@
+"""`contactart eval`: the paper's object-pose metrics per slot and per category, in its Table 2 layout.
+
+Metric definitions: contactart_data/model/metrics.py (and docs/results.md). The oracle (GT segmentation, GT
+NOCS, GT rotation and the GT NOCS box through the same `recover_poses` and metrics) checks the recovery and the
+metrics: on clean depth it must be exact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from contactart_data.conventions.seeds import stable_seed
+from contactart_data.conventions.slots import SEG_FIRST_PART, slot_names
+from contactart_data.errors import ContactArtError
+from contactart_data.model.checkpoint import CheckpointError, find_checkpoints, load_checkpoint
+from contactart_data.model.config import ModelConfig
+from contactart_data.model.data import Samples, load_samples
+from contactart_data.model.estimator import PartPoseNet, predict, recover_poses
+from contactart_data.model.metrics import TABLE_METRICS, average_row, pair_metrics, summarise
+
+# The paper's Tab 2 (HOI4D, real data; trained on ContactArt unless named), for reference beside ours. Its
+# categories are laptop, trashcan, safe and "Cabinet" (drawer); its Average is over those 4.
+PAPER_HOI4D = {
+    "Ours": {"laptop": (18.65, 52.45, 17.73, 18.91), "trashcan": (2.70, 41.95, 21.43, 30.75),
+             "safe": (8.43, 47.96, 16.24, 15.66), "drawer": (1.00, 50.40, 17.84, 22.60),
+             "Average": (7.69, 48.19, 18.31, 21.98)},
+    "ANCSH": {"laptop": (10.54, 47.8, 24.06, 23.35), "trashcan": (0.0, 38.38, 26.93, 36.72),
+              "safe": (1.66, 46.20, 18.63, 17.52), "drawer": (0.50, 49.83, 18.94, 23.33),
+              "Average": (3.17, 45.55, 22.14, 25.23)},
+    "HOI4D*": {"laptop": (61.95, 65.21, 6.24, 7.68), "trashcan": (22.8, 63.65, 7.05, 7.75),
+               "safe": (32.05, 62.31, 5.74, 6.85), "drawer": (22.07, 64.43, 6.46, 6.03),
+               "Average": (34.72, 63.90, 6.37, 7.08)},
+}
+
+
+def _pairs(res: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    """Per-(frame, slot) errors of the visible slots, with the slot index of each pair."""
+    m = batch["slot_valid"] & batch["slot_visible"]
+    d = lambda x: x[m].double().numpy()  # noqa: E731
+    out = pair_metrics(d(res["rot"]), d(res["center"]), d(res["boxes"]), d(batch["part_rot"]),
+                       d(batch["part_center"]), d(batch["boxes"]))
+    out["slot"] = torch.nonzero(m)[:, 1].numpy()
+    return out
+
+
+def _concat(chunks: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+
+
+def _report(category: str, pairs: dict[str, np.ndarray], seg_acc: float | None) -> dict[str, Any]:
+    names = slot_names(category)
+    per_slot = {names[k]: summarise({key: v[pairs["slot"] == k] for key, v in pairs.items()})
+                for k in range(len(names)) if (pairs["slot"] == k).any()}
+    out = {"category": category, **summarise(pairs), "per_slot": per_slot}
+    if seg_acc is not None:
+        out["seg_acc"] = seg_acc
+    return out
+
+
+def evaluate_samples(net: PartPoseNet, mean_box: torch.Tensor, config: ModelConfig, samples: Samples,
+                     batch_size: int = 32) -> dict[str, Any]:
+    """Metrics of a model on held-in-memory samples of one category (the val pass of training uses this)."""
+    was_training = net.training
+    net.eval()
+    gen = torch.Generator().manual_seed(stable_seed("ransac", config.train.seed))
+    chunks, correct, total = [], 0, 0
+    for start in range(0, len(samples), batch_size):
+        b = samples.batch(range(start, min(len(samples), start + batch_size)))
+        res = predict(net, b["points"], mean_box, config, generator=gen)
+        chunks.append(_pairs(res, b))
+        correct += int((res["seg"] == b["seg_slot"]).sum())
+        total += b["seg_slot"].numel()
+    net.train(was_training)
+    return _report(samples.category, _concat(chunks), correct / max(total, 1))
+
+
+def evaluate_oracle(samples: Samples) -> dict[str, Any]:
+    """GT segmentation (one-hot weights), GT NOCS, GT rotation and GT NOCS box through `recover_poses`."""
+    t = samples.tensors
+    p = t["slot_valid"].shape[1]
+    seg = t["seg_slot"]
+    w = torch.stack([(seg == SEG_FIRST_PART + k) for k in range(p)], 1).double()
+    nocs = t["nocs"].double().unsqueeze(1).expand(-1, p, -1, -1)
+    res = recover_poses(t["points"].double(), nocs, w, t["part_rot"].double(), t["nocs_box"].double(),
+                        robust_iters=0)
+    return _report(samples.category, _pairs(res, t), 1.0)
+
+
+def evaluate(checkpoint: str | os.PathLike, dataset: str | os.PathLike, split: str = "test",
+             at: str | None = None, categories: list[str] | None = None, depth: str | None = None,
+             progress: bool = False) -> dict[str, Any]:
+    """Evaluate the checkpoint(s) at `checkpoint` (a step folder, a category run folder or a run folder of
+    categories; or the word `oracle`) on `split` of `dataset` at version `at`. Returns the results mapping that
+    `write_results` writes."""
+    started = time.time()
+    per_cat: dict[str, Any] = {}
+    sources: dict[str, Any] = {}
+    if str(checkpoint) == "oracle":
+        from contactart_data.loaders import PointCloudDataset
+
+        cats = categories or sorted(set(PointCloudDataset(dataset, split="all", version=at,
+                                                          depth=depth or "stereo").index.categories))
+        for c in cats:
+            try:
+                s = load_samples(str(dataset), c, split, version=at, depth=depth or "stereo", progress=progress)
+            except ContactArtError as exc:
+                if "no " + c + " samples" in str(exc):
+                    continue
+                raise
+            per_cat[c] = evaluate_oracle(s)
+            sources[c] = {"method": "oracle", "snapshot_id": s.dataset["snapshot_id"]}
+        method = "oracle"
+        snapshot = next(iter(sources.values()))["snapshot_id"] if sources else None
+    else:
+        found = find_checkpoints(checkpoint)
+        loaded = [(p, *load_checkpoint(p)) for p in found]
+        if categories:
+            for c in categories:
+                if c not in {m["category"] for *_, m in loaded}:
+                    raise CheckpointError(f"{checkpoint} holds no {c} checkpoint (has "
+                                          f"{', '.join(m['category'] for *_, m in loaded)}); a model is per category")
+            loaded = [x for x in loaded if x[-1]["category"] in categories]
+        methods = {cfg.method for _, _, _, cfg, _ in loaded}
+        method = methods.pop() if len(methods) == 1 else "mixed"
+        snapshot = None
+        for path, net, mean_box, cfg, meta in loaded:
+            c = meta["category"]
+            d = depth or cfg.data.depth
+            s = load_samples(str(dataset), c, split, version=at, depth=d, points=cfg.data.points,
+                             threshold=cfg.data.threshold, progress=progress)
+            _check_fits(path, meta, s)
+            per_cat[c] = evaluate_samples(net, mean_box, cfg, s)
+            snapshot = s.dataset["snapshot_id"]
+            sources[c] = {"checkpoint": str(path), "method": cfg.method, "step": meta.get("step"),
+                          "trained_on": {k: meta["dataset"].get(k) for k in ("path", "snapshot_id", "split")}}
+    if not per_cat:
+        raise ContactArtError(f"nothing to evaluate: no {split} samples of the requested categories in {dataset}")
+    return {"method": method, "dataset": str(dataset), "version": at, "snapshot_id": snapshot, "split": split,
+            "depth": depth, "categories": per_cat, "Average": average_row(per_cat), "sources": sources,
+            "seconds": round(time.time() - started, 1)}
+
+
+def _check_fits(path: Path, meta: dict[str, Any], samples: Samples) -> None:
+    """Refuse data a checkpoint cannot be evaluated on: another hand model or slot layout."""
+    trained = meta["dataset"].get("hand_model")
+    here = samples.dataset.get("hand_model")
+    if (trained or {}) != (here or {}):
+        raise CheckpointError(f"{path} was trained on data of hand model {_hand_name(trained)}, but "
+                              f"{samples.dataset['path']} holds hand model {_hand_name(here)}")
+    if list(meta.get("slots", [])) != list(samples.dataset["slots"]):
+        raise CheckpointError(f"{path}: slot layout {meta.get('slots')} differs from the data's "
+                              f"{samples.dataset['slots']}")
+
+
+def _hand_name(h: dict | None) -> str:
+    if not h:
+        return "(none recorded)"
+    return str(h.get("name") or h.get("kind") or h)
+
+
+def table_markdown(results: dict[str, Any], title: str | None = None) -> str:
+    """The paper's Tab 2 layout: a row per (category, metric), plus the unweighted Average over categories."""
+    lines = [f"**{title or results['method']}** on {results['dataset']} @ {results.get('version') or 'main'} "
+             f"({results['split']}, snapshot {str(results.get('snapshot_id'))[:12]})", "",
+             "| Category | Metric | value | 10°10cm % | pairs |", "|---|---|---|---|---|"]
+    rows = list(results["categories"].items()) + [("Average", results["Average"])]
+    for cat, r in rows:
+        for i, (key, label, _unit) in enumerate(TABLE_METRICS):
+            extra = (f"{r['10deg10cm']:.2f}", str(r["pairs"])) if i == 0 else ("", "")
+            lines.append(f"| {cat if i == 0 else ''} | {label} | {r[key]:.2f} | {extra[0]} | {extra[1]} |")
+    lines += ["", "Per slot:", "", "| Category | Slot | 5°5cm | mIoU | R_err | T_err | pairs |",
+              "|---|---|---|---|---|---|---|"]
+    for cat, r in results["categories"].items():
+        for slot, v in r.get("per_slot", {}).items():
+            lines.append(f"| {cat} | {slot} | {v['5deg5cm']:.2f} | {v['mIoU']:.2f} | {v['R_err']:.2f} | "
+                         f"{v['T_err']:.2f} | {v['pairs']} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_results(results: dict[str, Any], out: str | os.PathLike) -> tuple[Path, Path]:
+    """Write results.json and results.md into folder `out` (atomically each)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = out / "results.json", out / "results.md"
+    for p, text in zip(paths, (json.dumps(results, indent=1) + "\n", table_markdown(results)), strict=True):
+        tmp = p.with_name(p.name + f".partial-{os.getpid()}")
+        tmp.write_text(text)
+        os.replace(tmp, p)
+    return paths

@@ -1,0 +1,189 @@
+"""`contactart train`: one model per category, seeded, resumable, validated every `eval_every` steps.
+
+Determinism: the weights start from `torch.manual_seed(seed)`; batch i is a slice of a stream of per-epoch
+permutations drawn from (seed, epoch); jitter noise from (seed, step); the learning rate is a function of the
+step. Nothing depends on wall time or on how often the run was interrupted, so a resumed run ends with the same
+weights as an uninterrupted one (tested), on the same machine and thread count.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from contactart_data._version import __version__
+from contactart_data.conventions.seeds import stable_seed
+from contactart_data.errors import ContactArtError
+from contactart_data.model.checkpoint import LAST, git_commit, save_checkpoint
+from contactart_data.model.config import ModelConfig, config_from_dict
+from contactart_data.model.data import Samples, load_samples, mean_nocs_box
+from contactart_data.model.estimator import build_net, count_parameters, pose_loss
+from contactart_data.model.evaluate import evaluate_samples
+
+
+def batch_indices(n: int, batch_size: int, step: int, seed: int) -> torch.Tensor:
+    """The sample indices of training step `step` (0-based): a slice of the stream of per-epoch permutations of
+    range(n), each drawn from (seed, epoch); a batch may span two epochs."""
+    start = step * batch_size
+    out, pos = [], start
+    while len(out) < batch_size:
+        epoch, offset = divmod(pos, n)
+        perm = torch.randperm(n, generator=torch.Generator().manual_seed(stable_seed("train-order", seed, epoch)))
+        take = perm[offset: offset + batch_size - len(out)]
+        out.extend(take.tolist())
+        pos += len(take)
+    return torch.tensor(out, dtype=torch.long)
+
+
+def learning_rate(config: ModelConfig, step: int) -> float:
+    """Cosine decay from train.lr to train.lr_final over train.steps."""
+    t = config.train
+    return t.lr_final + 0.5 * (t.lr - t.lr_final) * (1.0 + math.cos(math.pi * min(step, t.steps) / t.steps))
+
+
+def _resume(run_dir: Path, config: ModelConfig) -> tuple[Path | None, int]:
+    last = run_dir / LAST
+    if not last.exists():
+        return None, 0
+    import yaml
+
+    ckpt = last.resolve()
+    saved = config_from_dict(yaml.safe_load((ckpt / "config.yaml").read_text()))
+    if saved.to_dict() != config.to_dict():
+        diff = [k for k, v in _flat(config.to_dict()).items() if _flat(saved.to_dict()).get(k) != v]
+        raise ContactArtError(f"{run_dir} holds a run of another config (differs in {', '.join(diff[:3])}); "
+                              f"use another name= or runs_dir=, or delete {run_dir}")
+    state = torch.load(ckpt / "train_state.pt", map_location="cpu", weights_only=True)
+    return ckpt, int(state["step"])
+
+
+def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def train_category(config: ModelConfig, category: str, *, progress: bool = True,
+                   log: Callable[[str], None] = print, stop_after: int | None = None) -> Path:
+    """Train (or resume, or find finished) the model of one category; returns its newest checkpoint folder.
+    `stop_after` ends the run after that many steps of this call (for tests and benchmarks)."""
+    torch.set_num_threads(config.train.threads)
+    run_dir = config.run_dir(category)
+    ckpt, step = _resume(run_dir, config)
+    t = config.train
+    if ckpt is not None and step >= t.steps:
+        log(f"{category}: finished at step {step}: {ckpt}")
+        return ckpt
+    d = config.data
+    train = load_samples(d.dataset, category, d.train_split, version=d.version, depth=d.depth, points=d.points,
+                         threshold=d.threshold, progress=progress)
+    val = load_samples(d.dataset, category, d.val_split, version=d.version, depth=d.depth, points=d.points,
+                       threshold=d.threshold, progress=progress).subset(d.val_samples)
+    p = train.tensors["slot_valid"].shape[1]
+    torch.manual_seed(stable_seed("init", t.seed))
+    net = build_net(config, p)
+    mean_box = mean_nocs_box(train)
+    opt = torch.optim.Adam(net.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+    if ckpt is not None:
+        state = torch.load(ckpt / "model.pt", map_location="cpu", weights_only=True)
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(torch.load(ckpt / "train_state.pt", map_location="cpu", weights_only=True)["optimizer"])
+        log(f"{category}: resuming from step {step} ({ckpt.name})")
+    meta_base = {"category": category, "slots": train.dataset["slots"], "method": config.method,
+                 "dataset": {k: v for k, v in train.dataset.items() if k not in ("instances",)},
+                 "train_instances": train.dataset["instances"], "val_instances": val.dataset["instances"],
+                 "train_samples": len(train), "parameters": count_parameters(net),
+                 "package_version": __version__, "git_commit": git_commit()}
+    net.train()
+    val_metrics: dict[str, Any] | None = None
+    end = t.steps if stop_after is None else min(t.steps, step + stop_after)
+    bar = _Bar(progress, category, step, t.steps, log)
+    seen, clock = 0, time.time()
+    try:
+        while step < end:
+            idx = batch_indices(len(train), t.batch_size, step, t.seed)
+            batch = train.batch(idx)
+            if t.jitter > 0:
+                g = torch.Generator().manual_seed(stable_seed("jitter", t.seed, step))
+                batch["points"] = batch["points"] + t.jitter * torch.randn(batch["points"].shape, generator=g)
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(config, step)
+            out = net(batch["points"])
+            loss, parts = pose_loss(out, batch, config.loss)
+            if not math.isfinite(parts["total"]):
+                raise ContactArtError(f"{category}: the loss is {parts['total']} at step {step}; lower train.lr "
+                                      f"(now {t.lr})")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            seen += len(idx)
+            bar.update(step, parts, seen / max(time.time() - clock, 1e-9))
+            last_step = step == end
+            if step % t.eval_every == 0 or (last_step and step == t.steps):
+                val_metrics = evaluate_samples(net, mean_box, config, val)
+                bar.note(f"{category} step {step}: val 5°5cm {val_metrics['5deg5cm']:.1f}% mIoU "
+                         f"{val_metrics['mIoU']:.1f} R_err {val_metrics['R_err']:.2f}° T_err "
+                         f"{val_metrics['T_err']:.2f} cm seg {100 * val_metrics['seg_acc']:.1f}%", log)
+            if step % t.checkpoint_every == 0 or last_step:
+                ckpt = save_checkpoint(run_dir, step, net, mean_box, opt, config,
+                                       {**meta_base, "loss": parts, "val": val_metrics,
+                                        "seconds": round(time.time() - clock, 1)})
+    finally:
+        bar.close()
+    return ckpt
+
+
+def train(config: ModelConfig, categories: list[str] | None = None, *, progress: bool = True,
+          log: Callable[[str], None] = print) -> dict[str, Path]:
+    """Train every category of the config (or `categories`), one after the other."""
+    cats = categories or list(config.data.categories)
+    for c in cats:
+        if c not in config.data.categories:
+            raise ContactArtError(f"category {c!r} is not in the config's data.categories "
+                                  f"({', '.join(config.data.categories)})")
+    return {c: train_category(config, c, progress=progress, log=log) for c in cats}
+
+
+class _Bar:
+    """A rich progress bar with the loss and samples/s, or nothing."""
+
+    def __init__(self, on: bool, category: str, step: int, total: int, log: Callable[[str], None] = print):
+        self.progress, self.category, self.total, self.log = None, category, total, log
+        if on and os.environ.get("CONTACTART_NO_PROGRESS") != "1":
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                     TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
+            self.progress.start()
+            self.task = self.progress.add_task(f"train {category}", total=total, completed=step, info="")
+
+    def update(self, step: int, parts: dict[str, float], rate: float) -> None:
+        info = " ".join(f"{k} {v:.3f}" for k, v in parts.items()) + f" | {rate:.1f} samples/s"
+        if self.progress is not None:
+            self.progress.update(self.task, completed=step, info=info)
+        elif step % 100 == 0:
+            self.log(f"{self.category} step {step}/{self.total}: {info}")
+
+    def note(self, text: str, log: Callable[[str], None]) -> None:
+        if self.progress is not None:
+            self.progress.console.print(text)
+        else:
+            log(text)
+
+    def close(self) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+
+
+__all__ = ["batch_indices", "learning_rate", "train", "train_category", "Samples"]
