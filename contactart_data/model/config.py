@@ -98,11 +98,17 @@ class TrainConfig:
     checkpoint_every: int = 250
     threads: int = 2
     jitter: float = 0.0              # per-point Gaussian noise (m) added to training inputs; 0 = off
+    # Each training sample turned about the world up axis by U(-a, a) degrees (loaders' RotateUp). train5 has
+    # only 48 camera poses per category (12 instances x 2 episodes x 2 views): without it the estimator
+    # memorised them (laptop, step 500: train R_err 15 deg, val 72 deg; docs/results.md).
+    rotate_up: float = 180.0
 
     def check(self) -> TrainConfig:
         for k in ("batch_size", "steps", "eval_every", "checkpoint_every", "threads"):
             if getattr(self, k) < 1:
                 raise ConfigError(f"train.{k} must be >= 1, got {getattr(self, k)}")
+        if not 0 <= self.rotate_up <= 180:
+            raise ConfigError(f"train.rotate_up must be in [0, 180] degrees, got {self.rotate_up}")
         if not self.lr > 0 or self.lr_final < 0:
             raise ConfigError(f"train.lr must be > 0 and train.lr_final >= 0, got {self.lr}, {self.lr_final}")
         return self

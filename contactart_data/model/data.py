@@ -14,12 +14,16 @@ import numpy as np
 import torch
 
 from contactart_data.conventions.labelsets import pointcloud_set_name
+from contactart_data.conventions.seeds import stable_rng
 from contactart_data.conventions.slots import slot_names
 from contactart_data.loaders import PointCloudDataset
 
-# The sample keys a model uses (docs/loaders.md gives shapes, frames and units).
+# The sample keys a model uses (docs/loaders.md gives shapes, frames and units), and those `RotateUp` needs
+# besides them to move a sample consistently.
 KEYS = ("points", "seg_slot", "nocs", "part_rot", "part_rot6d", "slot_valid", "slot_visible", "part_nocs_scale",
         "part_nocs_trans", "nocs_box", "part_center", "boxes", "n_valid")
+AUGMENT_KEYS = ("up", "part_trans", "part_scale", "part_extents", "box_center", "nocs_center", "joint_type",
+                "joint_axis", "joint_pivot", "hand_joints", "hand_pose", "hand_shape", "hand_trans")
 IDS = ("episode_id", "instance_id", "view", "frame")
 
 
@@ -35,9 +39,26 @@ class Samples:
     def __len__(self) -> int:
         return len(self.tensors["points"])
 
-    def batch(self, idx: torch.Tensor | np.ndarray | list[int]) -> dict[str, torch.Tensor]:
+    def batch(self, idx: torch.Tensor | np.ndarray | list[int], rotate_up: float = 0.0,
+              seed: tuple[int | str, ...] = ()) -> dict[str, torch.Tensor]:
+        """The samples at idx, stacked. With `rotate_up` > 0 (radians), each is turned about the world up axis
+        by the loaders' `RotateUp(rotate_up)` (points, poses, boxes and targets together), its generator seeded
+        by `stable_rng(*seed, position in the batch)`."""
         idx = torch.as_tensor(idx, dtype=torch.long)
-        return {k: v[idx] for k, v in self.tensors.items()}
+        out = {k: v[idx] for k, v in self.tensors.items()}
+        if rotate_up > 0:
+            from contactart_data.loaders import RotateUp
+
+            turn = RotateUp(rotate_up)
+            moved = []
+            for i in range(len(idx)):
+                one = {k: v[i].numpy().copy() for k, v in out.items()}
+                one["_hand_model"] = self.dataset["hand_model"]
+                one = turn(one, stable_rng(*seed, i))
+                moved.append(one)
+            for k in out:
+                out[k] = torch.from_numpy(np.stack([m[k] for m in moved]))
+        return out
 
     def subset(self, n: int) -> Samples:
         """n samples evenly strided over the split (all when n >= len)."""
@@ -58,7 +79,7 @@ def load_samples(path: str, category: str, split: str, *, version: str | None, d
 
         raise ContactArtError(f"{path} at {version or 'main'} has no {category} samples in split {split!r} "
                               f"(instances per split: `contactart info {path}`)")
-    cols: dict[str, list] = {k: [] for k in KEYS}
+    cols: dict[str, list] = {k: [] for k in KEYS + AUGMENT_KEYS}
     ids: dict[str, list] = {k: [] for k in IDS}
     loader = ds.dataloader(batch_size=64, shuffle=False, num_workers=0)
     it = loader
@@ -67,7 +88,7 @@ def load_samples(path: str, category: str, split: str, *, version: str | None, d
 
         it = track(loader, description=f"reading {category} {split}", total=len(loader), transient=True)
     for batch in it:
-        for k in KEYS:
+        for k in cols:
             cols[k].append(batch[k])
         for k in IDS:
             v = batch[k]

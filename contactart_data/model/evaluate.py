@@ -23,7 +23,7 @@ from contactart_data.model.checkpoint import CheckpointError, find_checkpoints, 
 from contactart_data.model.config import ModelConfig
 from contactart_data.model.data import Samples, load_samples
 from contactart_data.model.estimator import PartPoseNet, predict, recover_poses
-from contactart_data.model.metrics import TABLE_METRICS, average_row, pair_metrics, summarise
+from contactart_data.model.metrics import MIN_POINTS, TABLE_METRICS, average_row, pair_metrics, summarise
 
 # The paper's Tab 2 (HOI4D, real data; trained on ContactArt unless named), for reference beside ours. Its
 # categories are laptop, trashcan, safe and "Cabinet" (drawer); its Average is over those 4.
@@ -40,13 +40,25 @@ PAPER_HOI4D = {
 }
 
 
+def slot_point_counts(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(B, P): the points of each slot among the first n_valid (the rest repeat them)."""
+    seg, n_valid = batch["seg_slot"], batch["n_valid"]
+    p = batch["slot_valid"].shape[1]
+    first = torch.arange(seg.shape[1])[None] < n_valid[:, None]
+    return torch.stack([((seg == SEG_FIRST_PART + k) & first).sum(1) for k in range(p)], 1)
+
+
 def _pairs(res: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-    """Per-(frame, slot) errors of the visible slots, with the slot index of each pair."""
-    m = batch["slot_valid"] & batch["slot_visible"]
+    """Per-(frame, slot) errors of the slots seen in >= MIN_POINTS points, with the slot index of each pair;
+    `few_points` counts the visible slots left out."""
+    counts = slot_point_counts(batch)
+    visible = batch["slot_valid"] & batch["slot_visible"]
+    m = visible & (counts >= MIN_POINTS)
     d = lambda x: x[m].double().numpy()  # noqa: E731
     out = pair_metrics(d(res["rot"]), d(res["center"]), d(res["boxes"]), d(batch["part_rot"]),
                        d(batch["part_center"]), d(batch["boxes"]))
     out["slot"] = torch.nonzero(m)[:, 1].numpy()
+    out["few_points"] = np.array([int((visible & ~m).sum())])
     return out
 
 
@@ -56,9 +68,10 @@ def _concat(chunks: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
 
 def _report(category: str, pairs: dict[str, np.ndarray], seg_acc: float | None) -> dict[str, Any]:
     names = slot_names(category)
+    few = int(pairs.pop("few_points").sum())
     per_slot = {names[k]: summarise({key: v[pairs["slot"] == k] for key, v in pairs.items()})
                 for k in range(len(names)) if (pairs["slot"] == k).any()}
-    out = {"category": category, **summarise(pairs), "per_slot": per_slot}
+    out = {"category": category, **summarise(pairs), "few_points": few, "per_slot": per_slot}
     if seg_acc is not None:
         out["seg_acc"] = seg_acc
     return out

@@ -7,7 +7,8 @@
   (a pair exactly on the boundary counts as under it);
 - IoU: the exact volume IoU of the two oriented boxes (8 corners each, any corner order), per (frame, part);
   mIoU is its mean.
-Pairs are the visible slots of a frame (`slot_valid & slot_visible`). A category's figure is the mean over its
+Pairs are the slots of a frame with at least MIN_POINTS of its (unique) points; the others are counted apart
+(`few_points`): a part seen in 1-9 points does not determine a scale, not even for the oracle. A category's figure is the mean over its
 pairs; a slot's over its pairs; the Average row is the unweighted mean over categories (as the paper's Tab 2).
 """
 
@@ -16,6 +17,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
+# Our choice (the paper is silent): on the test split of train5, 3% of visible laptop parts have < 10 points.
+MIN_POINTS = 10
 METRICS = ("5deg5cm", "10deg10cm", "mIoU", "R_err", "T_err")
 # What the paper's Tab 2 prints, in its order, with the direction of "better".
 TABLE_METRICS = (("5deg5cm", "5°5cm ↑", "%"), ("mIoU", "mIoU ↑", "%"), ("R_err", "R_err ↓", "°"),

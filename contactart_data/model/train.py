@@ -55,8 +55,11 @@ def _resume(run_dir: Path, config: ModelConfig) -> tuple[Path | None, int]:
 
     ckpt = last.resolve()
     saved = config_from_dict(yaml.safe_load((ckpt / "config.yaml").read_text()))
-    if saved.to_dict() != config.to_dict():
-        diff = [k for k, v in _flat(config.to_dict()).items() if _flat(saved.to_dict()).get(k) != v]
+    # data.categories only says which categories one command trains; each category's run is the rest.
+    mine, theirs = _flat(config.to_dict()), _flat(saved.to_dict())
+    mine.pop("data.categories"), theirs.pop("data.categories")
+    if mine != theirs:
+        diff = [k for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)]
         raise ContactArtError(f"{run_dir} holds a run of another config (differs in {', '.join(diff[:3])}); "
                               f"use another name= or runs_dir=, or delete {run_dir}")
     state = torch.load(ckpt / "train_state.pt", map_location="cpu", weights_only=True)
@@ -112,7 +115,7 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
     try:
         while step < end:
             idx = batch_indices(len(train), t.batch_size, step, t.seed)
-            batch = train.batch(idx)
+            batch = train.batch(idx, math.radians(t.rotate_up), ("rotate", t.seed, step))
             if t.jitter > 0:
                 g = torch.Generator().manual_seed(stable_seed("jitter", t.seed, step))
                 batch["points"] = batch["points"] + t.jitter * torch.randn(batch["points"].shape, generator=g)

@@ -7,6 +7,7 @@ method: ancsh
 data:
   dataset: data/train5
   version: v1
+  categories: [laptop, microwave, safe, trashcan, drawer]
 train:
   steps: 20000
   eval_every: 1000

@@ -1,0 +1,160 @@
+"""The model's metrics and pose recovery, against analytic values and an independent volume estimate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from contactart_data.conventions.nocs import box_corners
+from contactart_data.model.geometry import (
+    matrix_to_rot6d,
+    ransac_umeyama,
+    robust_scale_translation,
+    rot6d_to_matrix,
+    scale_translation,
+    umeyama,
+)
+from contactart_data.model.metrics import box_iou, rotation_error_deg, summarise, translation_error_cm, within
+
+
+def _box(center=(0, 0, 0), extents=(1, 1, 1), rot=None):
+    c = box_corners(np.asarray(center, float), np.asarray(extents, float))
+    if rot is not None:
+        c = (c - np.asarray(center)) @ np.asarray(rot).T + np.asarray(center)
+    return c
+
+
+def test_iou_identical_and_disjoint():
+    a = _box(extents=(0.3, 0.02, 0.2), rot=Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix())
+    assert box_iou(a, a) == pytest.approx(1.0, abs=1e-12)
+    assert box_iou(a, a + np.array([1.0, 0, 0])) == 0.0
+    assert box_iou(a, a + np.array([0.3, 0, 0])) == 0.0          # far enough along any axis of a: disjoint
+
+
+@pytest.mark.parametrize("shift", [0.1, 0.25, 0.5, 0.9])
+def test_iou_shifted_analytic(shift):
+    a, b = _box(extents=(1, 2, 3)), _box(center=(shift, 0, 0), extents=(1, 2, 3))
+    inter = (1 - shift) * 2 * 3
+    assert box_iou(a, b) == pytest.approx(inter / (12 - inter), abs=1e-6)
+    # shifted along two axes: the overlap is a box too
+    c = _box(center=(shift, 0.5, 0), extents=(1, 2, 3))
+    inter2 = (1 - shift) * 1.5 * 3
+    assert box_iou(a, c) == pytest.approx(inter2 / (12 - inter2), abs=1e-6)
+
+
+@pytest.mark.parametrize("deg", [10.0, 30.0, 45.0, 60.0, 90.0])
+def test_iou_rotated_about_axis_analytic(deg):
+    """Two unit cubes about the same centre, one turned by theta about z: the overlap is a prism whose base is
+    the intersection of a square and the same square turned (area 1 - corner triangles), height 1."""
+    th = np.radians(deg)
+    a = _box()
+    b = _box(rot=Rotation.from_euler("z", deg, degrees=True).as_matrix())
+    # The square [-1/2, 1/2]^2 turned by th (0 < th <= 90) loses 4 corner triangles of legs x and y with
+    # x + y + sqrt(x^2 + y^2) = 1 and y = x tan(th') (th' = th for th <= 45; by symmetry 90 - th beyond).
+    t = min(th, np.pi / 2 - th)
+    if t < 1e-12:
+        area = 1.0
+    else:
+        x = 1.0 / (1.0 + np.tan(t) + 1.0 / np.cos(t))
+        area = 1.0 - 4 * 0.5 * x * x * np.tan(t)
+    assert box_iou(a, b) == pytest.approx(area / (2 - area), abs=1e-6)
+
+
+def test_iou_corner_order_invariant():
+    rng = np.random.default_rng(0)
+    a = _box(center=(0.1, 0, 0.2), extents=(0.4, 0.3, 0.2), rot=Rotation.random(random_state=1).as_matrix())
+    b = _box(center=(0.15, 0.05, 0.2), extents=(0.3, 0.3, 0.3), rot=Rotation.random(random_state=2).as_matrix())
+    ref = box_iou(a, b)
+    assert 0.05 < ref < 0.95
+    for _ in range(5):
+        assert box_iou(a[rng.permutation(8)], b[rng.permutation(8)]) == pytest.approx(ref, abs=1e-12)
+        assert box_iou(b, a) == pytest.approx(ref, abs=1e-12)
+
+
+def _inside(points, corners):
+    """Points inside the box with these corners (corner order of docs/conventions.md)."""
+    o = corners[0]
+    axes = np.stack([corners[4] - o, corners[2] - o, corners[1] - o])       # x, y, z edges from corner 0
+    u = (points - o) @ axes.T / (axes * axes).sum(1)
+    return ((u >= 0) & (u <= 1)).all(1)
+
+
+def test_iou_agrees_with_monte_carlo_on_1000_random_pairs():
+    """Independent volume: sample box a uniformly (20k points), count the share inside b. The standard error
+    of that share is <= sqrt(0.25 / 20000) = 0.0035 of vol(a), so each IoU must agree within 0.02 (5.7 sigma)
+    and the mean absolute difference within 0.002."""
+    rng = np.random.default_rng(0)
+    diffs = []
+    n = 20000
+    for i in range(1000):
+        ea, eb = rng.uniform(0.05, 1.0, 3), rng.uniform(0.05, 1.0, 3)
+        ca = rng.normal(0, 0.05, 3)
+        cb = ca + rng.normal(0, 0.25, 3)
+        ra, rb = Rotation.random(2, random_state=i).as_matrix()
+        a, b = _box(ca, ea, ra), _box(cb, eb, rb)
+        u = rng.uniform(-0.5, 0.5, (n, 3)) * ea
+        pts = u @ ra.T + ca
+        vol_a, vol_b = ea.prod(), eb.prod()
+        inter = _inside(pts, b).mean() * vol_a
+        mc = inter / (vol_a + vol_b - inter)
+        diffs.append(box_iou(a, b) - mc)
+    diffs = np.abs(diffs)
+    assert diffs.max() < 0.02, diffs.max()
+    assert diffs.mean() < 0.002, diffs.mean()
+
+
+def test_rotation_error_of_known_rotations():
+    for deg in (0.0, 1.0, 5.0, 37.5, 90.0, 179.0):
+        r = Rotation.from_rotvec(np.radians(deg) * np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1, 2, -0.5]))
+        base = Rotation.random(random_state=3).as_matrix()
+        assert rotation_error_deg(r.as_matrix() @ base, base) == pytest.approx(deg, abs=1e-6)
+    assert translation_error_cm(np.array([0.0, 0.03, 0.04]), np.zeros(3)) == pytest.approx(5.0)
+
+
+def test_5deg5cm_boundary():
+    r = np.array([4.999, 5.0, 5.0, 5.001, 0.0, 0.0])
+    t = np.array([5.0, 4.999, 5.0, 0.0, 5.001, 0.0])
+    assert within(r, t, 5.0, 5.0).tolist() == [True, True, True, False, False, True]
+    s = summarise({"R_err": r, "T_err": t, "IoU": np.ones(6), "5deg5cm": within(r, t, 5, 5),
+                   "10deg10cm": within(r, t, 10, 10)})
+    assert s["5deg5cm"] == pytest.approx(400 / 6) and s["10deg10cm"] == 100.0 and s["pairs"] == 6
+
+
+def test_rot6d_round_trip_and_orthonormal():
+    rots = torch.from_numpy(Rotation.random(50, random_state=4).as_matrix())
+    assert torch.allclose(rot6d_to_matrix(matrix_to_rot6d(rots)), rots, atol=1e-12)
+    noisy = matrix_to_rot6d(rots) + 0.3 * torch.randn(50, 6, generator=torch.Generator().manual_seed(0),
+                                                      dtype=torch.float64)
+    r = rot6d_to_matrix(noisy)
+    assert torch.allclose(r.transpose(-1, -2) @ r, torch.eye(3, dtype=torch.float64).expand(50, 3, 3), atol=1e-12)
+    assert torch.allclose(torch.linalg.det(r), torch.ones(50, dtype=torch.float64), atol=1e-12)
+
+
+def _part(seed, n=300):
+    g = torch.Generator().manual_seed(seed)
+    nocs = torch.rand(n, 3, generator=g, dtype=torch.float64) * torch.tensor([0.9, 0.2, 0.6], dtype=torch.float64)
+    rot = torch.from_numpy(Rotation.random(random_state=seed).as_matrix())
+    s, t = torch.tensor(0.43, dtype=torch.float64), torch.tensor([0.1, -0.05, 0.9], dtype=torch.float64)
+    return nocs, rot, s, t, s * nocs @ rot.T + t
+
+
+def test_umeyama_recovers_scale_and_translation_to_under_a_mm():
+    nocs, rot, s, t, pts = _part(5)
+    s_hat, t_hat = scale_translation(pts[None], nocs[None, None], torch.ones(1, 1, len(nocs), dtype=torch.float64),
+                                     rot[None, None])
+    assert abs(float(s_hat) - float(s)) < 1e-9 and float((t_hat[0, 0] - t).norm()) < 1e-9
+    r2, s2, t2 = umeyama(nocs, pts)
+    assert torch.allclose(r2, rot, atol=1e-9) and abs(float(s2 - s)) < 1e-9 and float((t2 - t).norm()) < 1e-9
+    # 20% gross outliers: the trimmed refit and RANSAC stay within a millimetre; the plain fit does not
+    bad = pts.clone()
+    bad[::5] += torch.tensor([0.0, 0.0, 0.3], dtype=torch.float64)
+    w = torch.ones(1, 1, len(nocs), dtype=torch.float64)
+    _, t_plain = scale_translation(bad[None], nocs[None, None], w, rot[None, None])
+    s_rob, t_rob = robust_scale_translation(bad[None], nocs[None, None], w, rot[None, None], iters=2)
+    assert float((t_plain[0, 0] - t).norm()) > 0.01
+    assert float((t_rob[0, 0] - t).norm()) < 1e-3 and abs(float(s_rob) - float(s)) < 1e-3
+    r3, s3, t3, inl = ransac_umeyama(nocs, bad, 64, 0.01, torch.Generator().manual_seed(0))
+    assert float((t3 - t).norm()) < 1e-3 and rotation_error_deg(r3.numpy(), rot.numpy()) < 0.1
+    assert int(inl.sum()) == len(nocs) - len(nocs[::5])

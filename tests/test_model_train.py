@@ -1,0 +1,204 @@
+"""The model package end to end on a small real store: overfitting, checkpoints, resume after SIGKILL, the
+`contactart train` / `contactart eval` CLI, the oracle row and the refusals.
+
+Store: laptop instances 0-3 (split 2/1/1 by the stored rule), one episode each at 5 fps, one 160x120 view with
+D415 stereo at 424, point clouds of 256 points from clean and stereo depth; tagged `raw` before labelling
+and `v1` after. A tiny network (two set abstractions) keeps every training run to seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from click.testing import CliRunner
+from store_fixtures import set_stored_hand_model
+
+from contactart_data.cli import main
+from contactart_data.label import LabelOptions, label_contacts
+from contactart_data.model.checkpoint import load_checkpoint
+from contactart_data.model.config import load_config
+from contactart_data.model.data import load_samples
+from contactart_data.model.estimator import build_net, pose_loss, predict
+from contactart_data.model.evaluate import evaluate, evaluate_oracle
+from contactart_data.model.train import train
+from contactart_data.record.stage import RecordOptions, record_dataset
+from contactart_data.render.stage import RenderOptions, render_dataset
+from contactart_data.store import Dataset
+
+REPO = Path(__file__).resolve().parents[1]
+POINTS = 256
+TINY = {"sa": [[64, 0.08, 8, [16, 16, 32]], [None, 0.0, 0, [32, 64]]], "fp": [[64, 32], [32, 32]],
+        "head_hidden": 32, "rot_hidden": 32}
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory, renderer):
+    path = tmp_path_factory.mktemp("model") / "ds"
+    record_dataset(path, "laptop", RecordOptions(episodes_per_instance=1, fps=5.0), instances=[0, 1, 2, 3],
+                   progress=False)
+    render_dataset(path, RenderOptions(views=1, width=160, height=120, stereo_width=424), progress=False)
+    Dataset.open(path).tag("raw")
+    label_contacts(path, LabelOptions(points=POINTS, depth="both"), progress=False)
+    Dataset.open(path).tag("v1")
+    return path
+
+
+def _config(tmp_path: Path, store: Path, method: str = "contactart", **train) -> Path:
+    cfg = {"name": f"tiny-{method}", "method": method, "runs_dir": str(tmp_path / "runs"),
+           "data": {"dataset": str(store), "version": "v1", "categories": ["laptop"], "points": POINTS,
+                    "val_samples": 16},
+           "net": TINY,
+           "train": {"steps": 6, "batch_size": 4, "eval_every": 3, "checkpoint_every": 2, "threads": 1, **train}}
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    p = tmp_path / f"{method}.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    return p
+
+
+def test_shipped_configs_load_and_share_the_budget():
+    est = load_config(REPO / "recipes/model/estimator.yaml")
+    base = load_config(REPO / "recipes/model/ancsh.yaml")
+    assert est.method == "contactart" and base.method == "ancsh"
+    # the baseline gets the estimator's data, network and budget
+    assert est.data == base.data and est.net == base.net and est.train == base.train
+
+
+def test_overfits_8_samples(store):
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    cfg = _load(store)
+    s = load_samples(str(store), "laptop", "train", version="v1", points=POINTS)
+    b = s.batch(torch.linspace(0, len(s) - 1, 8).round().long())
+    net = build_net(cfg, 2)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(120):
+        out = net(b["points"])
+        loss, parts = pose_loss(out, b, cfg.loss)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(parts["total"])
+    assert min(losses[-5:]) < losses[0] / 10, (losses[0], losses[-5:])
+
+
+def _load(store: Path):
+    from contactart_data.model.config import config_from_dict
+
+    return config_from_dict({"data": {"dataset": str(store), "points": POINTS, "categories": ["laptop"]},
+                             "net": TINY})
+
+
+def test_train_checkpoint_round_trip_and_determinism(store, tmp_path):
+    cfg = load_config(_config(tmp_path, store))
+    ckpt = train(cfg, progress=False, log=lambda s: None)["laptop"]
+    assert ckpt.name == "step-000006" and (ckpt.parent / "last").resolve() == ckpt
+    meta = json.loads((ckpt / "meta.json").read_text())
+    assert meta["dataset"]["snapshot_id"] == Dataset.open(store, at="v1").snapshot_id
+    assert meta["dataset"]["split"] == "train" and meta["dataset"]["label_set"] == "pc_v*_stereo_n256_t5mm"
+    assert meta["dataset"]["hand_model"] and meta["package_version"] and meta["val"]["pairs"] > 0
+    assert meta["slots"] == ["base", "lid"] and meta["train_instances"] and meta["val_instances"]
+    assert yaml.safe_load((ckpt / "config.yaml").read_text())["data"]["points"] == POINTS
+    net, mean_box, cfg2, _ = load_checkpoint(ckpt.parent)
+    s = load_samples(str(store), "laptop", "test", version="v1", points=POINTS)
+    x = s.tensors["points"][:5]
+    a = predict(net, x, mean_box, cfg2)
+    net2, mean_box2, _, _ = load_checkpoint(ckpt)
+    b = predict(net2, x, mean_box2, cfg2)
+    for k in ("rot", "scale", "trans", "boxes"):
+        assert torch.equal(a[k], b[k]), k
+    # the same config trains the same weights
+    other = load_config(_config(tmp_path / "again", store))
+    ckpt2 = train(other, progress=False, log=lambda s: None)["laptop"]
+    w1 = torch.load(ckpt / "model.pt", weights_only=True)["net"]
+    w2 = torch.load(ckpt2 / "model.pt", weights_only=True)["net"]
+    assert all(torch.equal(w1[k], w2[k]) for k in w1)
+
+
+def _train_cmd(cfg: Path) -> list[str]:
+    return [sys.executable, "-c", "from contactart_data.cli import main; main()", "train", str(cfg), "--no-progress"]
+
+
+def test_sigkill_then_rerun_resumes_and_ends_with_the_same_weights(store, tmp_path):
+    cfg = _config(tmp_path / "killed", store, steps=40, checkpoint_every=2, eval_every=100)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(_train_cmd(cfg), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run = tmp_path / "killed" / "runs" / "tiny-contactart" / "laptop"
+    deadline = time.time() + 240
+    while time.time() < deadline and not (run / "step-000004").exists() and proc.poll() is None:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (run / "last").exists(), proc.stdout.read()
+    killed_at = int(os.readlink(run / "last").split("-")[1])
+    assert 4 <= killed_at < 40, "the run finished before the kill; make it longer"
+    again = subprocess.run(_train_cmd(cfg), env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert f"resuming from step {killed_at}" in again.stdout
+    assert os.readlink(run / "last") == "step-000040"
+    whole = _config(tmp_path / "whole", store, steps=40, checkpoint_every=2, eval_every=100)
+    subprocess.run(_train_cmd(whole), env=env, capture_output=True, text=True, timeout=600, check=True)
+    w1 = torch.load(run / "last" / "model.pt", weights_only=True)["net"]
+    w2 = torch.load(tmp_path / "whole/runs/tiny-contactart/laptop/last/model.pt", weights_only=True)["net"]
+    assert all(torch.equal(w1[k], w2[k]) for k in w1)
+
+
+def test_cli_train_eval_end_to_end_and_refusals(store, tmp_path):
+    runner = CliRunner()
+    for method in ("contactart", "ancsh"):
+        cfg = _config(tmp_path, store, method)
+        r = runner.invoke(main, ["train", str(cfg), "--no-progress"])
+        assert r.exit_code == 0, r.output
+        run = tmp_path / "runs" / f"tiny-{method}"
+        r = runner.invoke(main, ["eval", str(run), str(store), "--at", "v1", "--out", str(tmp_path / method)])
+        assert r.exit_code == 0, r.output
+        res = json.loads((tmp_path / method / "results.json").read_text())
+        assert res["method"] == method and res["split"] == "test" and set(res["categories"]) == {"laptop"}
+        lap = res["categories"]["laptop"]
+        assert lap["pairs"] > 0 and 0 <= lap["mIoU"] <= 100 and lap["R_err"] >= 0
+        assert set(lap["per_slot"]) <= {"base", "lid"}
+        md = (tmp_path / method / "results.md").read_text()
+        assert "| Average |" in md and "5°5cm" in md
+        assert res["Average"]["R_err"] == pytest.approx(lap["R_err"])
+    run = tmp_path / "runs" / "tiny-contactart"
+    # another category
+    r = runner.invoke(main, ["eval", str(run), str(store), "--at", "v1", "--category", "drawer"])
+    assert r.exit_code == 2 and "no drawer checkpoint" in r.output and len(r.output.strip().splitlines()) == 1
+    # a missing label set names the command that makes it
+    r = runner.invoke(main, ["eval", str(run), str(store), "--at", "raw"])
+    assert r.exit_code == 2 and "contactart label-contacts" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1
+    # data of another hand model
+    other = tmp_path / "other"
+    shutil.copytree(store, other)
+    set_stored_hand_model(other, {"name": "mano", "kind": "mano", "sha256": "0" * 64})
+    r = runner.invoke(main, ["eval", str(run), str(other)])          # main: the replaced identity
+    assert r.exit_code == 2 and "hand model" in r.output and len(r.output.strip().splitlines()) == 1, r.output
+    # a missing checkpoint
+    r = runner.invoke(main, ["eval", str(tmp_path / "nope"), str(store)])
+    assert r.exit_code == 2 and "no checkpoint" in r.output
+    # a bad config value
+    bad = _config(tmp_path, store)
+    r = runner.invoke(main, ["train", str(bad), "--set", "data.categories=[chair]"])
+    assert r.exit_code == 2 and "unknown category 'chair'" in r.output
+
+
+def test_oracle_is_exact_on_clean_depth(store):
+    """GT segmentation, NOCS, rotation and NOCS box through the estimator's pose recovery and metrics: on
+    clean depth every visible part is recovered (5°5cm 100%, IoU ~1), so the recovery and the metrics agree."""
+    s = load_samples(str(store), "laptop", "all", version="v1", depth="clean", points=POINTS)
+    r = evaluate_oracle(s)
+    assert r["pairs"] > 20
+    assert r["5deg5cm"] == 100.0 and r["R_err"] < 0.05 and r["T_err"] < 0.01 and r["mIoU"] > 99.9
+    res = evaluate("oracle", store, split="all", at="v1", depth="clean")
+    assert res["categories"]["laptop"]["mIoU"] > 99.9 and res["method"] == "oracle"
