@@ -41,7 +41,8 @@ ALLOWED: dict[str, frozenset[str]] = {
     "render": _UNDER_STAGES | {"assets", "hand", "record"},
     "label": _UNDER_STAGES | {"assets", "hand", "record", "render"},
     "loaders": _UNDER_STAGES | {"assets", "hand", "record", "render", "label"},
-    "model": _UNDER_STAGES | {"assets", "hand", "record", "render", "label", "loaders"},
+    # the model package (issue 14): loaders, hand, conventions and errors only; it never opens the store itself
+    "model": _BASE | {"hand", "loaders"},
     # tools over all stages
     "view": _ANY,
     "recipe": _ANY,

@@ -200,5 +200,13 @@ def test_oracle_is_exact_on_clean_depth(store):
     r = evaluate_oracle(s)
     assert r["pairs"] > 20
     assert r["5deg5cm"] == 100.0 and r["R_err"] < 0.05 and r["T_err"] < 0.01 and r["mIoU"] > 99.9
-    res = evaluate("oracle", store, split="all", at="v1", depth="clean")
+    res = evaluate("oracle", store, split="all", at="v1", depth="clean", points=POINTS)
     assert res["categories"]["laptop"]["mIoU"] > 99.9 and res["method"] == "oracle"
+    # RANSAC recovery through the CLI's --set, on stereo depth: written, one row per category
+    r = CliRunner().invoke(main, ["eval", "oracle", str(store), "--at", "v1", "--split", "all", "--points",
+                                  str(POINTS), "--set", "pose.recovery=ransac", "--out", str(store.parent / "o")])
+    assert r.exit_code == 0, r.output
+    out = json.loads((store.parent / "o" / "results.json").read_text())
+    assert out["overrides"] == ["pose.recovery=ransac"] and out["categories"]["laptop"]["pairs"] > 20
+    r = CliRunner().invoke(main, ["eval", "oracle", str(store), "--set", "data.points=3"])
+    assert r.exit_code == 2 and "only pose.* settings" in r.output

@@ -22,6 +22,7 @@ from contactart_data.errors import ContactArtError
 
 METHODS = ("contactart", "ancsh")
 BOX_SOURCES = ("category_mean", "predicted_nocs")
+RECOVERIES = ("plain", "trimmed", "ransac")
 
 
 class ConfigError(ContactArtError):
@@ -117,13 +118,23 @@ class TrainConfig:
 @dataclass(frozen=True)
 class PoseConfig:
     box: str = "category_mean"       # canonical NOCS box of an unseen instance (model-spec §1.4): our choice
-    robust_iters: int = 2            # trimmed refits of s, T at evaluation (0 = the plain weighted fit)
+    # s, T with R fixed, at evaluation (training has no pose-recovery loss): plain = the weighted least squares
+    # of the paper; trimmed = robust_iters refits without residuals > 3x the median; ransac = 2-point RANSAC
+    # (recovery_hypotheses, inliers within recovery_threshold m) and a refit on its inliers.
+    recovery: str = "trimmed"
+    robust_iters: int = 2
+    recovery_hypotheses: int = 32
+    recovery_threshold: float = 0.01
     ransac_hypotheses: int = 128     # the ANCSH baseline's RANSAC-Umeyama
     ransac_threshold: float = 0.02   # m
 
     def check(self) -> PoseConfig:
         if self.box not in BOX_SOURCES:
             raise ConfigError(f"pose.box must be one of {', '.join(BOX_SOURCES)}, got {self.box!r}")
+        if self.recovery not in RECOVERIES:
+            raise ConfigError(f"pose.recovery must be one of {', '.join(RECOVERIES)}, got {self.recovery!r}")
+        if self.recovery_hypotheses < 1 or not self.recovery_threshold > 0:
+            raise ConfigError("pose.recovery_hypotheses >= 1 and pose.recovery_threshold > 0")
         if self.robust_iters < 0 or self.ransac_hypotheses < 1 or not self.ransac_threshold > 0:
             raise ConfigError("pose.robust_iters >= 0, pose.ransac_hypotheses >= 1, pose.ransac_threshold > 0")
         return self

@@ -21,6 +21,7 @@ from contactart_data.conventions.slots import SEG_FIRST_PART
 from contactart_data.model.config import LossConfig, ModelConfig, NetConfig, PoseConfig
 from contactart_data.model.geometry import (
     posed_boxes,
+    ransac_scale_translation,
     ransac_umeyama,
     robust_scale_translation,
     rot6d_to_matrix,
@@ -97,14 +98,19 @@ def slot_nocs(nocs: torch.Tensor) -> torch.Tensor:
 
 
 def recover_poses(points: torch.Tensor, nocs: torch.Tensor, weights: torch.Tensor, rot: torch.Tensor,
-                  canon_box: torch.Tensor, robust_iters: int = 0) -> dict[str, torch.Tensor]:
+                  canon_box: torch.Tensor, pose: PoseConfig | None = None,
+                  generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
     """Poses and boxes with R given: points (B, N, 3), nocs (B, P, N, 3), weights (B, P, N), rot (B, P, 3, 3),
     canon_box (B, P, 8, 3) in NOCS -> rot, scale (B, P), trans (B, P, 3), boxes (B, P, 8, 3), center (B, P, 3).
-    The oracle row and the estimator both go through here."""
-    if robust_iters:
-        s, t = robust_scale_translation(points, nocs, weights, rot, iters=robust_iters)
-    else:
+    s and T by `pose.recovery` (None: the plain differentiable fit). The oracle row and the estimator both go
+    through here."""
+    if pose is None or pose.recovery == "plain":
         s, t = scale_translation(points, nocs, weights, rot)
+    elif pose.recovery == "trimmed":
+        s, t = robust_scale_translation(points, nocs, weights, rot, iters=pose.robust_iters)
+    else:
+        s, t = ransac_scale_translation(points, nocs, weights, rot, pose.recovery_hypotheses,
+                                        pose.recovery_threshold, generator)
     boxes = posed_boxes(canon_box, rot, s, t)
     return {"rot": rot, "scale": s, "trans": t, "boxes": boxes, "center": boxes.mean(-2)}
 
@@ -141,7 +147,7 @@ def predict(net: PartPoseNet, points: torch.Tensor, mean_box: torch.Tensor, conf
     canon = canonical_boxes(out, mean_box, config.pose)
     if config.method == "contactart":
         rot = rot6d_to_matrix(out["rot6d"])
-        res = recover_poses(points, nocs, prob, rot, canon, config.pose.robust_iters)
+        res = recover_poses(points, nocs, prob, rot, canon, config.pose, generator)
     else:
         res = _ransac_poses(points, nocs, out["seg_logits"].argmax(-1) - SEG_FIRST_PART, canon, config.pose,
                             generator)

@@ -20,7 +20,7 @@ from contactart_data.conventions.seeds import stable_seed
 from contactart_data.conventions.slots import SEG_FIRST_PART, slot_names
 from contactart_data.errors import ContactArtError
 from contactart_data.model.checkpoint import CheckpointError, find_checkpoints, load_checkpoint
-from contactart_data.model.config import ModelConfig
+from contactart_data.model.config import ModelConfig, PoseConfig, config_from_dict, set_dotted
 from contactart_data.model.data import Samples, load_samples
 from contactart_data.model.estimator import PartPoseNet, predict, recover_poses
 from contactart_data.model.metrics import MIN_POINTS, TABLE_METRICS, average_row, pair_metrics, summarise
@@ -94,46 +94,56 @@ def evaluate_samples(net: PartPoseNet, mean_box: torch.Tensor, config: ModelConf
     return _report(samples.category, _concat(chunks), correct / max(total, 1))
 
 
-def evaluate_oracle(samples: Samples) -> dict[str, Any]:
-    """GT segmentation (one-hot weights), GT NOCS, GT rotation and GT NOCS box through `recover_poses`."""
+def evaluate_oracle(samples: Samples, pose: PoseConfig | None = None) -> dict[str, Any]:
+    """GT segmentation (one-hot weights), GT NOCS, GT rotation and GT NOCS box through `recover_poses` with
+    the estimator's s, T recovery (`pose`, default the config default)."""
+    pose = pose or PoseConfig()
     t = samples.tensors
     p = t["slot_valid"].shape[1]
     seg = t["seg_slot"]
     w = torch.stack([(seg == SEG_FIRST_PART + k) for k in range(p)], 1).double()
     nocs = t["nocs"].double().unsqueeze(1).expand(-1, p, -1, -1)
-    res = recover_poses(t["points"].double(), nocs, w, t["part_rot"].double(), t["nocs_box"].double(),
-                        robust_iters=0)
+    res = recover_poses(t["points"].double(), nocs, w, t["part_rot"].double(), t["nocs_box"].double(), pose,
+                        torch.Generator().manual_seed(stable_seed("ransac", 0)))
     return _report(samples.category, _pairs(res, t), 1.0)
 
 
 def evaluate(checkpoint: str | os.PathLike, dataset: str | os.PathLike, split: str = "test",
              at: str | None = None, categories: list[str] | None = None, depth: str | None = None,
+             overrides: list[str] | tuple[str, ...] = (), points: int | None = None,
              progress: bool = False) -> dict[str, Any]:
     """Evaluate the checkpoint(s) at `checkpoint` (a step folder, a category run folder or a run folder of
     categories; or the word `oracle`) on `split` of `dataset` at version `at`. Returns the results mapping that
-    `write_results` writes."""
+    `write_results` writes. `overrides` (`pose.key=value`) change how poses are recovered from the network's
+    outputs (recovery, canonical box), e.g. to compare choices on val."""
     started = time.time()
+    for a in overrides:
+        if not a.startswith("pose."):
+            raise ContactArtError(f"--set {a!r}: evaluation overrides only pose.* settings")
     per_cat: dict[str, Any] = {}
     sources: dict[str, Any] = {}
     if str(checkpoint) == "oracle":
         from contactart_data.loaders import PointCloudDataset
 
-        cats = categories or sorted(set(PointCloudDataset(dataset, split="all", version=at,
-                                                          depth=depth or "stereo").index.categories))
+        index = PointCloudDataset(dataset, split="all", version=at, depth=depth or "stereo",
+                                  points=points or 1024).index
+        cats = categories or sorted({e.category for e in index.episodes})
         for c in cats:
             try:
-                s = load_samples(str(dataset), c, split, version=at, depth=depth or "stereo", progress=progress)
+                s = load_samples(str(dataset), c, split, version=at, depth=depth or "stereo",
+                                 points=points or 1024, progress=progress)
             except ContactArtError as exc:
                 if "no " + c + " samples" in str(exc):
                     continue
                 raise
-            per_cat[c] = evaluate_oracle(s)
+            per_cat[c] = evaluate_oracle(s, _with(ModelConfig(), overrides).pose)
             sources[c] = {"method": "oracle", "snapshot_id": s.dataset["snapshot_id"]}
         method = "oracle"
         snapshot = next(iter(sources.values()))["snapshot_id"] if sources else None
     else:
         found = find_checkpoints(checkpoint)
-        loaded = [(p, *load_checkpoint(p)) for p in found]
+        loaded = [(p, net, box, _with(cfg, overrides), meta)
+                  for p in found for net, box, cfg, meta in [load_checkpoint(p)]]
         if categories:
             for c in categories:
                 if c not in {m["category"] for *_, m in loaded}:
@@ -146,6 +156,8 @@ def evaluate(checkpoint: str | os.PathLike, dataset: str | os.PathLike, split: s
         for path, net, mean_box, cfg, meta in loaded:
             c = meta["category"]
             d = depth or cfg.data.depth
+            if points is not None and points != cfg.data.points:
+                raise CheckpointError(f"{path} was trained on {cfg.data.points}-point clouds, not {points}")
             s = load_samples(str(dataset), c, split, version=at, depth=d, points=cfg.data.points,
                              threshold=cfg.data.threshold, progress=progress)
             _check_fits(path, meta, s)
@@ -155,9 +167,18 @@ def evaluate(checkpoint: str | os.PathLike, dataset: str | os.PathLike, split: s
                           "trained_on": {k: meta["dataset"].get(k) for k in ("path", "snapshot_id", "split")}}
     if not per_cat:
         raise ContactArtError(f"nothing to evaluate: no {split} samples of the requested categories in {dataset}")
-    return {"method": method, "dataset": str(dataset), "version": at, "snapshot_id": snapshot, "split": split,
+    return {"method": method, "overrides": list(overrides), "dataset": str(dataset), "version": at, "snapshot_id": snapshot, "split": split,
             "depth": depth, "categories": per_cat, "Average": average_row(per_cat), "sources": sources,
             "seconds": round(time.time() - started, 1)}
+
+
+def _with(config: ModelConfig, overrides: list[str] | tuple[str, ...]) -> ModelConfig:
+    if not overrides:
+        return config
+    d = config.to_dict()
+    for a in overrides:
+        set_dotted(d, a)
+    return config_from_dict(d)
 
 
 def _check_fits(path: Path, meta: dict[str, Any], samples: Samples) -> None:

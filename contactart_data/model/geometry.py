@@ -145,3 +145,33 @@ def box_from_extents(extents: torch.Tensor, center: torch.Tensor | float = 0.5) 
     if center.dim() > 0:
         center = center.unsqueeze(-2)
     return center + 0.5 * extents.unsqueeze(-2) * signs
+
+
+def ransac_scale_translation(points: torch.Tensor, nocs: torch.Tensor, weights: torch.Tensor, rot: torch.Tensor,
+                             hypotheses: int = 32, threshold: float = 0.01,
+                             generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """s, T of p = s R n + T with R given, by RANSAC: each hypothesis fits s and T to 2 points drawn by weight;
+    the one whose points within `threshold` (m) carry the most weight wins, and `scale_translation` refits on
+    those points. Shapes as `scale_translation`; not differentiable in the choice of inliers (evaluation)."""
+    if nocs.dim() == 3:
+        nocs = nocs.unsqueeze(1).expand(-1, weights.shape[1], -1, -1)
+    b, p, n = weights.shape
+    w = weights.detach().reshape(b * p, n).clamp_min(0) + 1e-12
+    pick = torch.multinomial(w, 2 * hypotheses, replacement=True, generator=generator).reshape(b, p, hypotheses, 2)
+    rn = torch.einsum("bpij,bpnj->bpni", rot, nocs)                           # (B, P, N, 3)
+    pts = points.unsqueeze(1).expand(-1, p, -1, -1)
+    g = lambda x, i: torch.gather(x, 2, i.unsqueeze(-1).expand(-1, -1, -1, 3))  # noqa: E731
+    r1, r2 = g(rn, pick[..., 0]), g(rn, pick[..., 1])                         # (B, P, H, 3)
+    p1, p2 = g(pts, pick[..., 0]), g(pts, pick[..., 1])
+    dr = r1 - r2
+    s_h = ((p1 - p2) * dr).sum(-1) / (dr * dr).sum(-1).clamp_min(_EPS)         # |R dn| = |dn|
+    t_h = 0.5 * (p1 + p2 - s_h.unsqueeze(-1) * (r1 + r2))
+    res = (s_h[..., None, None] * rn.unsqueeze(2) + t_h.unsqueeze(3) - pts.unsqueeze(2)).norm(dim=-1)
+    inl = res < threshold                                                      # (B, P, H, N)
+    score = (inl * weights.detach().unsqueeze(2)).sum(-1)
+    score = torch.where((s_h > 0) & ((dr * dr).sum(-1) > 1e-8), score, torch.full_like(score, -1.0))
+    best = score.argmax(-1)                                                    # (B, P)
+    mask = torch.gather(inl, 2, best[..., None, None].expand(-1, -1, 1, n)).squeeze(2)
+    enough = (mask * (weights > 0)).sum(-1, keepdim=True) >= 3
+    w_fit = torch.where(enough, weights * mask, weights)
+    return scale_translation(points, nocs, w_fit, rot)

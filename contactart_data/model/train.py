@@ -77,9 +77,11 @@ def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
 
 
 def train_category(config: ModelConfig, category: str, *, progress: bool = True,
-                   log: Callable[[str], None] = print, stop_after: int | None = None) -> Path:
+                   log: Callable[[str], None] = print, stop_after: int | None = None,
+                   on_step: Callable[[int], None] | None = None) -> Path:
     """Train (or resume, or find finished) the model of one category; returns its newest checkpoint folder.
-    `stop_after` ends the run after that many steps of this call (for tests and benchmarks)."""
+    `stop_after` ends the run after that many steps of this call; `on_step(step)` is called after each step
+    (benchmarks/model_bench.py times the loop with it)."""
     torch.set_num_threads(config.train.threads)
     run_dir = config.run_dir(category)
     ckpt, step = _resume(run_dir, config)
@@ -132,6 +134,8 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
             step += 1
             seen += len(idx)
             bar.update(step, parts, seen / max(time.time() - clock, 1e-9))
+            if on_step is not None:
+                on_step(step)
             last_step = step == end
             if step % t.eval_every == 0 or (last_step and step == t.steps):
                 val_metrics = evaluate_samples(net, mean_box, config, val)
