@@ -56,7 +56,7 @@ def save_checkpoint(run_dir: Path, step: int, net: PartPoseNet, mean_box: torch.
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
-    torch.save({"net": net.state_dict(), "mean_box": mean_box, "num_slots": net.num_slots}, tmp / "model.pt")
+    torch.save({"net": {k: v.cpu() for k, v in net.state_dict().items()}, "mean_box": mean_box.cpu(), "num_slots": net.num_slots}, tmp / "model.pt")
     if optimizer is not None:
         torch.save({"optimizer": optimizer.state_dict(), "step": step}, tmp / "train_state.pt")
     (tmp / "config.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 import yaml
 
 from contactart_data.conventions.categories import CATEGORIES
@@ -98,6 +99,7 @@ class TrainConfig:
     eval_every: int = 250
     checkpoint_every: int = 250
     threads: int = 2
+    device: str = "auto"             # auto: CUDA when torch sees a GPU, else CPU; or "cpu", "cuda", "cuda:1"
     jitter: float = 0.0              # per-point Gaussian noise (m) added to training inputs; 0 = off
     # Each training sample turned about the world up axis by U(-a, a) degrees (loaders' RotateUp). train5 has
     # only 48 camera poses per category (12 instances x 2 episodes x 2 views): without it the estimator
@@ -108,6 +110,8 @@ class TrainConfig:
         for k in ("batch_size", "steps", "eval_every", "checkpoint_every", "threads"):
             if getattr(self, k) < 1:
                 raise ConfigError(f"train.{k} must be >= 1, got {getattr(self, k)}")
+        if not (self.device in ("auto", "cpu") or self.device.startswith("cuda")):
+            raise ConfigError(f"train.device must be auto, cpu or cuda[:N], got {self.device!r}")
         if not 0 <= self.rotate_up <= 180:
             raise ConfigError(f"train.rotate_up must be in [0, 180] degrees, got {self.rotate_up}")
         if not self.lr > 0 or self.lr_final < 0:
@@ -159,6 +163,13 @@ class ModelConfig:
         for part in (self.data, self.net, self.loss, self.train, self.pose):
             part.check()
         return self
+
+    def device(self) -> torch.device:
+        """The torch device of `train.device` (auto: CUDA when available)."""
+        name = self.train.device
+        if name == "auto":
+            name = "cuda" if torch.cuda.is_available() else "cpu"
+        return torch.device(name)
 
     def to_dict(self) -> dict[str, Any]:
         return _plain(dataclasses.asdict(self))

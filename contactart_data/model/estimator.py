@@ -139,9 +139,13 @@ def canonical_boxes(out: dict[str, torch.Tensor], mean_box: torch.Tensor, pose: 
 def predict(net: PartPoseNet, points: torch.Tensor, mean_box: torch.Tensor, config: ModelConfig,
             out: dict[str, torch.Tensor] | None = None, generator: torch.Generator | None = None
             ) -> dict[str, torch.Tensor]:
-    """Part poses and boxes of a batch of clouds (B, N, 3) -> the keys of `recover_poses` plus `seg` (B, N)."""
+    """Part poses and boxes of a batch of clouds (B, N, 3) -> the keys of `recover_poses` plus `seg` (B, N).
+    The network runs on its own device; the pose recovery (seeded RANSAC included) on the CPU."""
     if out is None:
-        out = net(points)
+        device = next(net.parameters()).device
+        out = net(points.to(device))
+    out = {k: v.cpu() for k, v in out.items()}
+    points = points.cpu()
     prob = out["seg_logits"].softmax(-1)[..., SEG_FIRST_PART:].transpose(1, 2)   # (B, P, N)
     nocs = slot_nocs(out["nocs"])
     canon = canonical_boxes(out, mean_box, config.pose)

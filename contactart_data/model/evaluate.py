@@ -161,7 +161,7 @@ def evaluate(checkpoint: str | os.PathLike, dataset: str | os.PathLike, split: s
             s = load_samples(str(dataset), c, split, version=at, depth=d, points=cfg.data.points,
                              threshold=cfg.data.threshold, progress=progress)
             _check_fits(path, meta, s)
-            per_cat[c] = evaluate_samples(net, mean_box, cfg, s)
+            per_cat[c] = evaluate_samples(net.to(cfg.device()), mean_box, cfg, s)
             snapshot = s.dataset["snapshot_id"]
             sources[c] = {"checkpoint": str(path), "method": cfg.method, "step": meta.get("step"),
                           "trained_on": {k: meta["dataset"].get(k) for k in ("path", "snapshot_id", "split")}}

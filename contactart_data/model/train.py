@@ -58,6 +58,11 @@ def _resume(run_dir: Path, config: ModelConfig) -> tuple[Path | None, int]:
     # data.categories only says which categories one command trains; each category's run is the rest.
     mine, theirs = _flat(config.to_dict()), _flat(saved.to_dict())
     mine.pop("data.categories"), theirs.pop("data.categories")
+    # a setting added to the package after the run started counts only when it is set away from its default
+    defaults = _flat(ModelConfig().to_dict())
+    for k in set(mine) - set(theirs):
+        if mine[k] == defaults.get(k):
+            mine.pop(k)
     if mine != theirs:
         diff = [k for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)]
         raise ContactArtError(f"{run_dir} holds a run of another config (differs in {', '.join(diff[:3])}); "
@@ -96,13 +101,14 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
                        threshold=d.threshold, progress=progress).subset(d.val_samples)
     p = train.tensors["slot_valid"].shape[1]
     torch.manual_seed(stable_seed("init", t.seed))
-    net = build_net(config, p)
+    device = config.device()
+    net = build_net(config, p).to(device)
     mean_box = mean_nocs_box(train)
     opt = torch.optim.Adam(net.parameters(), lr=t.lr, weight_decay=t.weight_decay)
     if ckpt is not None:
-        state = torch.load(ckpt / "model.pt", map_location="cpu", weights_only=True)
+        state = torch.load(ckpt / "model.pt", map_location=device, weights_only=True)
         net.load_state_dict(state["net"])
-        opt.load_state_dict(torch.load(ckpt / "train_state.pt", map_location="cpu", weights_only=True)["optimizer"])
+        opt.load_state_dict(torch.load(ckpt / "train_state.pt", map_location=device, weights_only=True)["optimizer"])
         log(f"{category}: resuming from step {step} ({ckpt.name})")
     meta_base = {"category": category, "slots": train.dataset["slots"], "method": config.method,
                  "dataset": {k: v for k, v in train.dataset.items() if k not in ("instances",)},
@@ -121,6 +127,7 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
             if t.jitter > 0:
                 g = torch.Generator().manual_seed(stable_seed("jitter", t.seed, step))
                 batch["points"] = batch["points"] + t.jitter * torch.randn(batch["points"].shape, generator=g)
+            batch = {k: v.to(device) for k, v in batch.items()}
             for group in opt.param_groups:
                 group["lr"] = learning_rate(config, step)
             out = net(batch["points"])

@@ -1,0 +1,54 @@
+"""Side-by-side results in the paper's Table 2 layout, from `contactart eval` results.json files.
+
+    python tools/results_table.py NAME=RESULTS.json [NAME=RESULTS.json ...] [--paper]
+
+One column per results file (named NAME), a row per (category, metric) and the unweighted Average over the
+categories each file holds; `--paper` adds the paper's HOI4D columns (real data, its own test set: for
+reference only, not comparable number for number) and their Average over the paper's 4 categories.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from contactart_data.model.evaluate import PAPER_HOI4D  # noqa: E402
+from contactart_data.model.metrics import TABLE_METRICS  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("results", nargs="+", metavar="NAME=RESULTS.json")
+    ap.add_argument("--paper", action="store_true", help="add the paper's HOI4D columns (Tab 2)")
+    args = ap.parse_args()
+    cols = []
+    for item in args.results:
+        name, _, path = item.partition("=")
+        if not path:
+            ap.error(f"{item!r}: use NAME=RESULTS.json")
+        cols.append((name, json.loads(Path(path).read_text())))
+    cats = []
+    for _, r in cols:
+        cats += [c for c in r["categories"] if c not in cats]
+    paper = list(PAPER_HOI4D) if args.paper else []
+    head = [n for n, _ in cols] + [f"paper {p} (HOI4D)" for p in paper]
+    print("| Category | Metric | " + " | ".join(head) + " |")
+    print("|---|---|" + "---|" * len(head))
+    for cat in [*cats, "Average"]:
+        for i, (key, label, _) in enumerate(TABLE_METRICS):
+            row = []
+            for _, r in cols:
+                v = r["Average"] if cat == "Average" else r["categories"].get(cat)
+                row.append(f"{v[key]:.2f}" if v else "-")
+            for p in paper:
+                v = PAPER_HOI4D[p].get(cat)
+                row.append(f"{v[i]:.2f}" if v else "-")
+            print(f"| {cat if i == 0 else ''} | {label} | " + " | ".join(row) + " |")
+
+
+if __name__ == "__main__":
+    main()
