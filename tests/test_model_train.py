@@ -153,6 +153,23 @@ def test_sigkill_then_rerun_resumes_and_ends_with_the_same_weights(store, tmp_pa
     assert all(torch.equal(w1[k], w2[k]) for k in w1)
 
 
+def test_ctrl_c_checkpoints_the_step_it_stopped_at_and_exits_130(store, tmp_path):
+    cfg = _config(tmp_path, store, steps=400, checkpoint_every=1000, eval_every=1000)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(_train_cmd(cfg), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in proc.stdout:            # --no-progress logs every 100 steps
+        lines.append(line)
+        if "step 100/400" in line:
+            proc.send_signal(signal.SIGINT)
+            break
+    rest = proc.communicate(timeout=300)[0]
+    assert proc.returncode == 130, "".join(lines) + rest
+    run = tmp_path / "runs" / "tiny-contactart" / "laptop"
+    stopped = int(os.readlink(run / "last").split("-")[1])
+    assert 100 <= stopped < 400 and f"interrupted at step {stopped}" in rest
+
+
 def test_cli_train_eval_end_to_end_and_refusals(store, tmp_path):
     runner = CliRunner()
     for method in ("contactart", "ancsh"):

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -120,6 +122,12 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
     end = t.steps if stop_after is None else min(t.steps, step + stop_after)
     bar = _Bar(progress, category, step, t.steps, log)
     seen, clock = 0, time.time()
+    # Ctrl-C ends the run after the step in progress, with a checkpoint there (an interrupt inside the
+    # optimiser's update would leave a half-updated state that no checkpoint may hold).
+    interrupted: list[bool] = []
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
     try:
         while step < end:
             idx = batch_indices(len(train), t.batch_size, step, t.seed)
@@ -149,12 +157,17 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
                 bar.note(f"{category} step {step}: val 5°5cm {val_metrics['5deg5cm']:.1f}% mIoU "
                          f"{val_metrics['mIoU']:.1f} R_err {val_metrics['R_err']:.2f}° T_err "
                          f"{val_metrics['T_err']:.2f} cm seg {100 * val_metrics['seg_acc']:.1f}%", log)
-            if step % t.checkpoint_every == 0 or last_step:
+            if step % t.checkpoint_every == 0 or last_step or interrupted:
                 ckpt = save_checkpoint(run_dir, step, net, mean_box, opt, config,
                                        {**meta_base, "loss": parts, "val": val_metrics,
                                         "seconds": round(time.time() - clock, 1)})
+            if interrupted:
+                bar.note(f"{category}: interrupted at step {step}; checkpoint {ckpt.name} written", log)
+                raise KeyboardInterrupt
     finally:
         bar.close()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
     return ckpt
 
 
