@@ -210,6 +210,30 @@ def test_cli_train_eval_end_to_end_and_refusals(store, tmp_path):
     assert r.exit_code == 2 and "unknown category 'chair'" in r.output
 
 
+def test_training_with_the_discriminator_and_eval_with_tta(store, tmp_path):
+    """L = L_pose + lambda_adv L_adv with D's own steps; D saved with the checkpoint; `eval --tta` reports the
+    same checkpoint without and with test-time adaptation."""
+    cfg = _config(tmp_path, store)
+    r = CliRunner().invoke(main, ["train", str(cfg), "--no-progress", "--set", "adv.weight=0.1", "--set",
+                                  "name=adv"])
+    assert r.exit_code == 0, r.output
+    run = tmp_path / "runs" / "adv"
+    meta = json.loads((run / "laptop" / "last" / "meta.json").read_text())
+    assert meta["loss"]["adv"] > 0 and meta["loss"]["d"] > 0
+    r = CliRunner().invoke(main, ["eval", str(run), str(store), "--at", "v1", "--tta", "--set", "tta.steps=1",
+                                  "--out", str(tmp_path / "tta")])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "tta" / "results.json").read_text())
+    w, wo = res["categories_tta"]["laptop"], res["categories"]["laptop"]
+    assert w["pairs"] == wo["pairs"] > 0 and w["tta_seconds_per_frame"] > 0
+    assert "w/ TTA" in (tmp_path / "tta" / "results.md").read_text()
+    # a checkpoint without a discriminator is refused for --tta
+    plain = tmp_path / "runs" / "tiny-contactart"
+    CliRunner().invoke(main, ["train", str(cfg), "--no-progress"])
+    r = CliRunner().invoke(main, ["eval", str(plain), str(store), "--at", "v1", "--tta"])
+    assert r.exit_code == 2 and "holds no discriminator" in r.output
+
+
 def test_oracle_is_exact_on_clean_depth(store):
     """GT segmentation, NOCS, rotation and NOCS box through the estimator's pose recovery and metrics: on
     clean depth every visible part is recovered (5°5cm 100%, IoU ~1), so the recovery and the metrics agree."""
@@ -226,4 +250,4 @@ def test_oracle_is_exact_on_clean_depth(store):
     out = json.loads((store.parent / "o" / "results.json").read_text())
     assert out["overrides"] == ["pose.recovery=ransac"] and out["categories"]["laptop"]["pairs"] > 20
     r = CliRunner().invoke(main, ["eval", "oracle", str(store), "--set", "data.points=3"])
-    assert r.exit_code == 2 and "only pose.* settings" in r.output
+    assert r.exit_code == 2 and "only pose.* and tta.* settings" in r.output

@@ -24,6 +24,7 @@ import yaml
 from contactart_data.conventions.slots import slot_names
 from contactart_data.errors import ContactArtError
 from contactart_data.model.config import ModelConfig, config_from_dict
+from contactart_data.model.discriminator import BoxDiscriminator
 from contactart_data.model.estimator import PartPoseNet, build_net
 
 LAST = "last"
@@ -47,8 +48,11 @@ def git_commit() -> str | None:
 
 
 def save_checkpoint(run_dir: Path, step: int, net: PartPoseNet, mean_box: torch.Tensor,
-                    optimizer: torch.optim.Optimizer | None, config: ModelConfig, meta: dict[str, Any]) -> Path:
-    """Write step-<step>/ under run_dir and point `last` at it; returns the folder."""
+                    optimizer: torch.optim.Optimizer | None, config: ModelConfig, meta: dict[str, Any],
+                    disc: torch.nn.Module | None = None, optimizer_disc: torch.optim.Optimizer | None = None
+                    ) -> Path:
+    """Write step-<step>/ under run_dir and point `last` at it; returns the folder. The discriminator, when
+    trained, is saved beside the estimator (model.pt key `disc`)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     name = f"step-{step:06d}"
     final = run_dir / name
@@ -56,9 +60,16 @@ def save_checkpoint(run_dir: Path, step: int, net: PartPoseNet, mean_box: torch.
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
-    torch.save({"net": {k: v.cpu() for k, v in net.state_dict().items()}, "mean_box": mean_box.cpu(), "num_slots": net.num_slots}, tmp / "model.pt")
+    weights = {"net": {k: v.cpu() for k, v in net.state_dict().items()}, "mean_box": mean_box.cpu(),
+               "num_slots": net.num_slots}
+    if disc is not None:
+        weights["disc"] = {k: v.cpu() for k, v in disc.state_dict().items()}
+    torch.save(weights, tmp / "model.pt")
     if optimizer is not None:
-        torch.save({"optimizer": optimizer.state_dict(), "step": step}, tmp / "train_state.pt")
+        state = {"optimizer": optimizer.state_dict(), "step": step}
+        if optimizer_disc is not None:
+            state["optimizer_disc"] = optimizer_disc.state_dict()
+        torch.save(state, tmp / "train_state.pt")
     (tmp / "config.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
     (tmp / "meta.json").write_text(json.dumps({**meta, "step": step}, indent=1, default=str) + "\n")
     if final.exists():
@@ -102,6 +113,21 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[PartPoseNet, torch.Tensor,
         raise CheckpointError(f"{p}: weights do not fit its config's network ({str(exc).splitlines()[0]})") from None
     net.eval()
     return net, state["mean_box"], config, meta
+
+
+def load_discriminator(path: str | os.PathLike) -> BoxDiscriminator:
+    """The discriminator saved with a checkpoint (trained with adv.weight > 0), frozen, in eval mode."""
+    p = resolve_checkpoint(path)
+    state = torch.load(p / "model.pt", map_location="cpu", weights_only=True)
+    if "disc" not in state:
+        raise CheckpointError(f"{p} holds no discriminator: train with --set adv.weight=... (recipes/model/)")
+    config = config_from_dict(yaml.safe_load((p / "config.yaml").read_text()))
+    disc = BoxDiscriminator(int(state["num_slots"]), config.adv.hidden, config.adv.frame)
+    disc.load_state_dict(state["disc"])
+    disc.eval()
+    for q in disc.parameters():
+        q.requires_grad_(False)
+    return disc
 
 
 def find_checkpoints(path: str | os.PathLike) -> list[Path]:

@@ -46,11 +46,14 @@ def train_cmd(config: str, overrides: tuple[str, ...], categories: tuple[str, ..
 @click.option("--points", default=None, type=int,
               help="Points per cloud (default: the checkpoint's; oracle: 1024).")
 @click.option("--set", "overrides", multiple=True, metavar="pose.KEY=VALUE",
-              help="Override how poses are recovered, e.g. --set pose.recovery=ransac; repeatable.")
+              help="Override pose recovery or TTA settings, e.g. --set pose.recovery=ransac; repeatable.")
+@click.option("--tta", is_flag=True,
+              help="Also evaluate after test-time adaptation with the checkpoint's discriminator (w/o and w/).")
 @click.option("--out", default=None, type=click.Path(),
               help="Folder for results.json and results.md (default: CHECKPOINT/eval-SPLIT, or runs/oracle).")
 def eval_cmd(checkpoint: str, dataset: str, split: str, at: str | None, categories: tuple[str, ...],
-             depth: str | None, points: int | None, overrides: tuple[str, ...], out: str | None) -> None:
+             depth: str | None, points: int | None, overrides: tuple[str, ...], tta: bool,
+             out: str | None) -> None:
     """Evaluate checkpoints on unseen instances: per slot and per category R_err (°), T_err (cm, at the part
     centre), 5°5cm, 10°10cm and exact oriented-box mIoU, in the paper's Table 2 layout with an unweighted
     Average row.
@@ -64,13 +67,14 @@ def eval_cmd(checkpoint: str, dataset: str, split: str, at: str | None, categori
       contactart eval runs/estimator/laptop/last data/train5 --split val
       contactart eval oracle data/train5 --at v1 --depth clean
       contactart eval runs/estimator data/train5 --split val --set pose.recovery=ransac --out runs/cmp
+      contactart eval runs/estimator-adv data/train5 --at v1 --tta --set tta.steps=10
     """
     from pathlib import Path
 
     from contactart_data.model.evaluate import evaluate, table_markdown, write_results
 
     results = evaluate(checkpoint, dataset, split=split, at=at, categories=list(categories) or None, depth=depth,
-                       overrides=overrides, points=points, progress=True)
+                       overrides=overrides, points=points, tta=tta, progress=True)
     if out is None:
         out = (Path("runs") / "oracle" / f"eval-{split}-{results['depth'] or 'stereo'}" if checkpoint == "oracle"
                else Path(checkpoint) / f"eval-{split}")

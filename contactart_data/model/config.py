@@ -145,6 +145,49 @@ class PoseConfig:
 
 
 @dataclass(frozen=True)
+class AdvConfig:
+    """The articulation discriminator (paper Sec 4.2; model-spec §2): all values ours unless marked."""
+
+    weight: float = 0.0              # lambda_adv of L = L_pose + lambda_adv L_adv (paper Eq 8); 0 = no D
+    frame: str = "object"            # boxes as D sees them: camera (m) or object (centred, RMS-scaled)
+    hidden: int = 128
+    lr: float = 1e-4                 # Adam for D
+    d_steps: int = 1                 # D updates per estimator step (D's step sees detached estimates)
+
+    def check(self) -> AdvConfig:
+        if self.weight < 0 or not self.lr > 0 or self.d_steps < 1 or self.hidden < 1:
+            raise ConfigError("adv.weight >= 0, adv.lr > 0, adv.d_steps >= 1, adv.hidden >= 1")
+        if self.frame not in ("camera", "object"):
+            raise ConfigError(f"adv.frame must be camera or object, got {self.frame!r}")
+        return self
+
+
+TTA_PARAMS = ("all", "heads", "norm")
+TTA_UNITS = ("frame", "sequence")
+
+
+@dataclass(frozen=True)
+class TTAConfig:
+    """Test-time adaptation of the estimator by L_adv alone, D frozen (paper Sec 4.4): all values ours."""
+
+    params: str = "norm"             # which estimator parameters move: all, heads, or norm (BatchNorm affine)
+    steps: int = 5
+    lr: float = 1e-4                 # Adam
+    unit: str = "frame"              # adapt per frame, or per sequence (an episode-view's frames together)
+    reset: bool = True               # restore the weights before each unit
+    grad_clip: float = 1.0           # gradient-norm clip of each step
+
+    def check(self) -> TTAConfig:
+        if self.params not in TTA_PARAMS:
+            raise ConfigError(f"tta.params must be one of {', '.join(TTA_PARAMS)}, got {self.params!r}")
+        if self.unit not in TTA_UNITS:
+            raise ConfigError(f"tta.unit must be one of {', '.join(TTA_UNITS)}, got {self.unit!r}")
+        if self.steps < 0 or not self.lr > 0 or not self.grad_clip > 0:
+            raise ConfigError("tta.steps >= 0, tta.lr > 0 and tta.grad_clip > 0")
+        return self
+
+
+@dataclass(frozen=True)
 class ModelConfig:
     name: str = "estimator"
     method: str = "contactart"       # contactart: seg + NOCS + 6D rotation heads; ancsh: seg + NOCS, RANSAC pose
@@ -154,13 +197,15 @@ class ModelConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     pose: PoseConfig = field(default_factory=PoseConfig)
+    adv: AdvConfig = field(default_factory=AdvConfig)
+    tta: TTAConfig = field(default_factory=TTAConfig)
 
     def check(self) -> ModelConfig:
         if self.method not in METHODS:
             raise ConfigError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if not self.name or "/" in self.name:
             raise ConfigError(f"name must be a non-empty folder name, got {self.name!r}")
-        for part in (self.data, self.net, self.loss, self.train, self.pose):
+        for part in (self.data, self.net, self.loss, self.train, self.pose, self.adv, self.tta):
             part.check()
         return self
 
@@ -178,7 +223,8 @@ class ModelConfig:
         return Path(self.runs_dir) / self.name / category
 
 
-_SECTIONS = {"data": DataConfig, "net": NetConfig, "loss": LossConfig, "train": TrainConfig, "pose": PoseConfig}
+_SECTIONS = {"data": DataConfig, "net": NetConfig, "loss": LossConfig, "train": TrainConfig, "pose": PoseConfig,
+             "adv": AdvConfig, "tta": TTAConfig}
 
 
 def _plain(x: Any) -> Any:

@@ -183,3 +183,25 @@ def count_parameters(net: nn.Module) -> int:
 
 __all__: list[Any] = ["PartPoseNet", "build_net", "canonical_boxes", "count_parameters", "pose_loss", "predict",
                       "recover_poses"]
+
+
+def predicted_visible(out: dict[str, torch.Tensor], n_valid: torch.Tensor | None = None,
+                      min_points: int = 10) -> torch.Tensor:
+    """(B, P) bool: slot k holds >= min_points of the points segmented by the network (no ground truth)."""
+    label = out["seg_logits"].argmax(-1) - SEG_FIRST_PART                  # (B, N)
+    p = out["nocs"].shape[2]
+    member = label.unsqueeze(1) == torch.arange(p, device=label.device)[None, :, None]
+    if n_valid is not None:
+        member = member & (torch.arange(label.shape[1], device=label.device)[None, None] < n_valid[:, None, None])
+    return member.sum(-1) >= min_points
+
+
+def differentiable_boxes(out: dict[str, torch.Tensor], points: torch.Tensor, mean_box: torch.Tensor
+                         ) -> torch.Tensor:
+    """(B, P, 8, 3) boxes from the network's outputs, differentiable in all of them: R from the 6D head, s and T
+    from the plain probability-weighted fit, the category-mean NOCS box (what D judges in training and TTA)."""
+    prob = out["seg_logits"].softmax(-1)[..., SEG_FIRST_PART:].transpose(1, 2)
+    rot = rot6d_to_matrix(out["rot6d"])
+    s, t = scale_translation(points, slot_nocs(out["nocs"]), prob, rot)
+    canon = mean_box.to(points).expand(points.shape[0], -1, -1, -1)
+    return posed_boxes(canon, rot, s, t)

@@ -94,6 +94,32 @@ def evaluate_samples(net: PartPoseNet, mean_box: torch.Tensor, config: ModelConf
     return _report(samples.category, _concat(chunks), correct / max(total, 1))
 
 
+def evaluate_samples_tta(net: PartPoseNet, disc: Any, mean_box: torch.Tensor, config: ModelConfig,
+                         samples: Samples, batch_size: int = 32) -> dict[str, Any]:
+    """`evaluate_samples` after test-time adaptation (model/tta.py): units of one frame, or of an episode-view's
+    frames (`tta.unit`); only the points and n_valid reach the adaptation. Adds seconds per frame."""
+    from contactart_data.model.tta import INPUT_KEYS, tta_predict
+
+    gen = torch.Generator().manual_seed(stable_seed("ransac", config.train.seed))
+    if config.tta.unit == "frame":
+        groups = [list(range(i, min(len(samples), i + batch_size))) for i in range(0, len(samples), batch_size)]
+    else:
+        keys: dict[tuple, list[int]] = {}
+        for i, (e, v) in enumerate(zip(samples.ids["episode_id"], samples.ids["view"], strict=True)):
+            keys.setdefault((e, v), []).append(i)
+        groups = list(keys.values())
+    chunks, started = [], time.time()
+    for g in groups:
+        b = samples.batch(g)
+        inputs = {k: b[k] for k in INPUT_KEYS}
+        units = None if config.tta.unit == "frame" else [list(range(len(g)))]
+        res = tta_predict(net, disc, inputs, mean_box, config, units=units, generator=gen)
+        chunks.append(_pairs(res, b))
+    out = _report(samples.category, _concat(chunks), None)
+    out["tta_seconds_per_frame"] = (time.time() - started) / max(len(samples), 1)
+    return out
+
+
 def evaluate_oracle(samples: Samples, pose: PoseConfig | None = None) -> dict[str, Any]:
     """GT segmentation (one-hot weights), GT NOCS, GT rotation and GT NOCS box through `recover_poses` with
     the estimator's s, T recovery (`pose`, default the config default)."""
@@ -110,17 +136,20 @@ def evaluate_oracle(samples: Samples, pose: PoseConfig | None = None) -> dict[st
 
 def evaluate(checkpoint: str | os.PathLike, dataset: str | os.PathLike, split: str = "test",
              at: str | None = None, categories: list[str] | None = None, depth: str | None = None,
-             overrides: list[str] | tuple[str, ...] = (), points: int | None = None,
+             overrides: list[str] | tuple[str, ...] = (), points: int | None = None, tta: bool = False,
              progress: bool = False) -> dict[str, Any]:
     """Evaluate the checkpoint(s) at `checkpoint` (a step folder, a category run folder or a run folder of
     categories; or the word `oracle`) on `split` of `dataset` at version `at`. Returns the results mapping that
     `write_results` writes. `overrides` (`pose.key=value`) change how poses are recovered from the network's
-    outputs (recovery, canonical box), e.g. to compare choices on val."""
+    outputs (recovery, canonical box), e.g. to compare choices on val; `tta.*` ones the adaptation. With `tta`,
+    each checkpoint is also evaluated after test-time adaptation with its discriminator (`categories_tta`,
+    `Average_tta`: the paper's Table 7 compares the two)."""
     started = time.time()
     for a in overrides:
-        if not a.startswith("pose."):
-            raise ContactArtError(f"--set {a!r}: evaluation overrides only pose.* settings")
+        if not a.startswith(("pose.", "tta.")):
+            raise ContactArtError(f"--set {a!r}: evaluation overrides only pose.* and tta.* settings")
     per_cat: dict[str, Any] = {}
+    per_cat_tta: dict[str, Any] = {}
     sources: dict[str, Any] = {}
     if str(checkpoint) == "oracle":
         from contactart_data.loaders import PointCloudDataset
@@ -162,14 +191,22 @@ def evaluate(checkpoint: str | os.PathLike, dataset: str | os.PathLike, split: s
                              threshold=cfg.data.threshold, progress=progress)
             _check_fits(path, meta, s)
             per_cat[c] = evaluate_samples(net.to(cfg.device()), mean_box, cfg, s)
+            if tta:
+                from contactart_data.model.checkpoint import load_discriminator
+
+                per_cat_tta[c] = evaluate_samples_tta(net.cpu(), load_discriminator(path), mean_box, cfg, s)
             snapshot = s.dataset["snapshot_id"]
             sources[c] = {"checkpoint": str(path), "method": cfg.method, "step": meta.get("step"),
                           "trained_on": {k: meta["dataset"].get(k) for k in ("path", "snapshot_id", "split")}}
     if not per_cat:
         raise ContactArtError(f"nothing to evaluate: no {split} samples of the requested categories in {dataset}")
-    return {"method": method, "overrides": list(overrides), "dataset": str(dataset), "version": at, "snapshot_id": snapshot, "split": split,
-            "depth": depth, "categories": per_cat, "Average": average_row(per_cat), "sources": sources,
-            "seconds": round(time.time() - started, 1)}
+    out = {"method": method, "overrides": list(overrides), "dataset": str(dataset), "version": at,
+           "snapshot_id": snapshot, "split": split, "depth": depth, "categories": per_cat,
+           "Average": average_row(per_cat), "sources": sources}
+    if tta:
+        out["categories_tta"], out["Average_tta"] = per_cat_tta, average_row(per_cat_tta)
+    out["seconds"] = round(time.time() - started, 1)
+    return out
 
 
 def _with(config: ModelConfig, overrides: list[str] | tuple[str, ...]) -> ModelConfig:
@@ -215,6 +252,16 @@ def table_markdown(results: dict[str, Any], title: str | None = None) -> str:
         for slot, v in r.get("per_slot", {}).items():
             lines.append(f"| {cat} | {slot} | {v['5deg5cm']:.2f} | {v['mIoU']:.2f} | {v['R_err']:.2f} | "
                          f"{v['T_err']:.2f} | {v['pairs']} |")
+    if "categories_tta" in results:
+        lines += ["", "Test-time adaptation (the paper's Table 7 layout; the same checkpoint without and with):", "",
+                  "| Category | Metric | w/o TTA | w/ TTA |", "|---|---|---|---|"]
+        rows_tta = list(results["categories_tta"].items()) + [("Average", results["Average_tta"])]
+        plain = dict(rows)
+        for cat, r in rows_tta:
+            for i, (key, label, _unit) in enumerate(TABLE_METRICS):
+                lines.append(f"| {cat if i == 0 else ''} | {label} | {plain[cat][key]:.2f} | {r[key]:.2f} |")
+        per_frame = [r["tta_seconds_per_frame"] for r in results["categories_tta"].values()]
+        lines += ["", f"TTA time: {1000 * max(per_frame):.0f} ms per frame at most over the categories."]
     return "\n".join(lines) + "\n"
 
 

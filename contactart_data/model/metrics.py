@@ -73,6 +73,8 @@ def box_iou(a: np.ndarray, b: np.ndarray, tol: float = 1e-9) -> float:
     other, and crossings of either box's edges with the other's faces. Its volume is that of their convex hull.
     """
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return 0.0                                                      # a failed prediction overlaps nothing
     try:
         vol_a, vol_b = ConvexHull(a).volume, ConvexHull(b).volume
     except QhullError:

@@ -25,8 +25,10 @@ from contactart_data.errors import ContactArtError
 from contactart_data.model.checkpoint import LAST, git_commit, save_checkpoint
 from contactart_data.model.config import ModelConfig, config_from_dict
 from contactart_data.model.data import Samples, load_samples, mean_nocs_box
-from contactart_data.model.estimator import build_net, count_parameters, pose_loss
-from contactart_data.model.evaluate import evaluate_samples
+from contactart_data.model.discriminator import BoxDiscriminator, adv_loss, d_loss
+from contactart_data.model.estimator import build_net, count_parameters, differentiable_boxes, pose_loss
+from contactart_data.model.evaluate import evaluate_samples, slot_point_counts
+from contactart_data.model.metrics import MIN_POINTS
 
 
 def batch_indices(n: int, batch_size: int, step: int, seed: int) -> torch.Tensor:
@@ -107,10 +109,21 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
     net = build_net(config, p).to(device)
     mean_box = mean_nocs_box(train)
     opt = torch.optim.Adam(net.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+    disc, opt_d = None, None
+    if config.adv.weight > 0:
+        if config.method != "contactart":
+            raise ContactArtError("adv.weight > 0 needs method contactart (differentiable boxes)")
+        torch.manual_seed(stable_seed("init-disc", t.seed))
+        disc = BoxDiscriminator(p, config.adv.hidden, config.adv.frame).to(device)
+        opt_d = torch.optim.Adam(disc.parameters(), lr=config.adv.lr, betas=(0.5, 0.999))
     if ckpt is not None:
         state = torch.load(ckpt / "model.pt", map_location=device, weights_only=True)
         net.load_state_dict(state["net"])
-        opt.load_state_dict(torch.load(ckpt / "train_state.pt", map_location=device, weights_only=True)["optimizer"])
+        train_state = torch.load(ckpt / "train_state.pt", map_location=device, weights_only=True)
+        opt.load_state_dict(train_state["optimizer"])
+        if disc is not None:
+            disc.load_state_dict(state["disc"])
+            opt_d.load_state_dict(train_state["optimizer_disc"])
         log(f"{category}: resuming from step {step} ({ckpt.name})")
     meta_base = {"category": category, "slots": train.dataset["slots"], "method": config.method,
                  "dataset": {k: v for k, v in train.dataset.items() if k not in ("instances",)},
@@ -140,12 +153,26 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
                 group["lr"] = learning_rate(config, step)
             out = net(batch["points"])
             loss, parts = pose_loss(out, batch, config.loss)
+            if disc is not None:
+                fake = differentiable_boxes(out, batch["points"], mean_box.to(device))
+                mask = batch["slot_valid"] & (slot_point_counts(batch) >= MIN_POINTS)
+                l_adv = adv_loss(disc(fake, mask))
+                loss = loss + config.adv.weight * l_adv
+                parts["adv"] = float(l_adv.detach())
+                parts["total"] = float(loss.detach())
             if not math.isfinite(parts["total"]):
                 raise ContactArtError(f"{category}: the loss is {parts['total']} at step {step}; lower train.lr "
                                       f"(now {t.lr})")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if disc is not None:
+                for _ in range(config.adv.d_steps):       # D sees the estimates detached (Eq 2)
+                    l_d = d_loss(disc(batch["boxes"], mask), disc(fake.detach(), mask))
+                    opt_d.zero_grad(set_to_none=True)
+                    l_d.backward()
+                    opt_d.step()
+                parts["d"] = float(l_d.detach())
             step += 1
             seen += len(idx)
             bar.update(step, parts, seen / max(time.time() - clock, 1e-9))
@@ -158,7 +185,8 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
                          f"{val_metrics['mIoU']:.1f} R_err {val_metrics['R_err']:.2f}° T_err "
                          f"{val_metrics['T_err']:.2f} cm seg {100 * val_metrics['seg_acc']:.1f}%", log)
             if step % t.checkpoint_every == 0 or last_step or interrupted:
-                ckpt = save_checkpoint(run_dir, step, net, mean_box, opt, config,
+                ckpt = save_checkpoint(run_dir, step, net, mean_box, opt, config, disc=disc, optimizer_disc=opt_d,
+                                       meta=
                                        {**meta_base, "loss": parts, "val": val_metrics,
                                         "seconds": round(time.time() - clock, 1)})
             if interrupted:

@@ -1,0 +1,137 @@
+"""The articulation discriminator and test-time adaptation (issue 15): losses and gradients on hand-made inputs,
+masking, the box frame, which parameters TTA may move, reset between units, and no ground truth at test time.
+Networks are small and random, clouds synthetic: each test takes well under a second or two."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from contactart_data.conventions.nocs import box_corners
+from contactart_data.model.config import ModelConfig, TTAConfig, config_from_dict
+from contactart_data.model.discriminator import BoxDiscriminator, adv_loss, d_loss, normalise_boxes
+from contactart_data.model.estimator import build_net
+from contactart_data.model.tta import INPUT_KEYS, adapt, tta_parameters, tta_predict
+
+TINY = {"sa": [[32, 0.2, 8, [16, 16, 32]], [None, 0.0, 0, [32, 64]]], "fp": [[64, 32], [32, 32]],
+        "head_hidden": 32, "rot_hidden": 32}
+
+
+def _config(**tta) -> ModelConfig:
+    return config_from_dict({"net": TINY, "tta": {"steps": 2, "lr": 1e-2, **tta}})
+
+
+def _boxes(b=4, p=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    c = torch.rand(b, p, 3, generator=g)
+    e = 0.1 + torch.rand(b, p, 3, generator=g)
+    return torch.from_numpy(box_corners(c.numpy(), e.numpy())).float()
+
+
+def test_lsgan_losses_and_gradients_by_hand():
+    ones, zeros = torch.ones(5), torch.zeros(5)
+    assert float(d_loss(ones, zeros)) == 0.0 and float(d_loss(zeros, ones)) == 2.0
+    assert float(adv_loss(ones)) == 0.0 and float(adv_loss(zeros)) == 1.0
+    x = torch.tensor([0.0, 0.5, 2.0], requires_grad=True)
+    adv_loss(x).backward()
+    assert torch.allclose(x.grad, 2 * (x.detach() - 1) / 3)          # d/dx mean((x - 1)^2)
+    r = torch.tensor([0.2, 1.0], requires_grad=True)
+    f = torch.tensor([0.3, -0.5], requires_grad=True)
+    d_loss(r, f).backward()
+    assert torch.allclose(r.grad, 2 * (r.detach() - 1) / 2) and torch.allclose(f.grad, 2 * f.detach() / 2)
+
+
+def test_discriminator_ignores_masked_slots_and_object_frame_is_place_and_size_free():
+    torch.manual_seed(0)
+    disc = BoxDiscriminator(3, hidden=16, frame="object")
+    boxes = _boxes()
+    mask = torch.tensor([[True, True, False]] * 4)
+    other = boxes.clone()
+    other[:, 2] = 100.0 * torch.randn(4, 8, 3)                         # anything in the masked slot
+    assert torch.equal(disc(boxes, mask), disc(other, mask))
+    zeros = boxes.clone()
+    zeros[:, 2] = 0.0
+    assert torch.equal(disc(boxes, mask), disc(zeros, mask))
+    moved = 2.5 * boxes + torch.tensor([1.0, -3.0, 0.5])
+    assert torch.allclose(disc(moved, mask), disc(boxes, mask), atol=1e-5)
+    n = normalise_boxes(boxes, mask, "object")
+    assert torch.allclose(n[:, :2].mean((1, 2)), torch.zeros(4, 3), atol=1e-6)
+    cam = BoxDiscriminator(3, hidden=16, frame="camera")
+    assert not torch.allclose(cam(moved, mask), cam(boxes, mask))
+    # gradients reach the unmasked slots only
+    b = boxes.clone().requires_grad_(True)
+    disc(b, mask).sum().backward()
+    assert b.grad[:, 2].abs().max() == 0 and b.grad[:, :2].abs().max() > 0
+
+
+def _cloud_batch(n=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    pts = torch.randn(n, 128, 3, generator=g) * torch.tensor([0.15, 0.1, 0.05]) + torch.tensor([0.0, 0.0, 0.8])
+    return {"points": pts, "n_valid": torch.full((n,), 128)}
+
+
+def _nets(config):
+    torch.manual_seed(1)
+    net = build_net(config, 3).eval()
+    for m in net.modules():                          # running statistics as a trained net would have them
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.running_var.fill_(0.5)
+    disc = BoxDiscriminator(3, hidden=16)
+    mean_box = _boxes(1, 3)[0] * 0.5 + 0.25
+    return net, disc, mean_box
+
+
+@pytest.mark.parametrize("which", ["all", "heads", "norm"])
+def test_a_tta_step_moves_only_the_allowed_parameters(which):
+    cfg = _config(params=which, steps=1)
+    net, disc, box = _nets(cfg)
+    # what each choice allows, by name, independently of tta_parameters
+    bn = {f"{m}.{q}" for m, mod in net.named_modules() if isinstance(mod, torch.nn.BatchNorm1d | torch.nn.BatchNorm2d)
+          for q in ("weight", "bias")}
+    every = {n for n, _ in net.named_parameters()}
+    names = {"all": every, "heads": {n for n in every if n.split(".")[0] in ("seg_head", "nocs_head", "rot_head")},
+             "norm": bn}[which]
+    assert {n for n, p in net.named_parameters() if id(p) in {id(q) for q in tta_parameters(net, which)}} == names
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    d_before = {k: v.clone() for k, v in disc.state_dict().items()}
+    b = _cloud_batch(1)
+    adapt(net, disc, b["points"], b["n_valid"], box, cfg.tta)
+    after = net.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed, "the step moved nothing"
+    assert changed <= names, sorted(changed - names)
+    assert all(torch.equal(d_before[k], v) for k, v in disc.state_dict().items())     # D is frozen
+
+
+def test_reset_keeps_units_apart_and_no_reset_would_leak():
+    cfg = _config(params="all", steps=3)
+    net, disc, box = _nets(cfg)
+    b = _cloud_batch(2)
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    both = tta_predict(net, disc, b, box, cfg, units=[[0], [1]])
+    alone = tta_predict(net, disc, {k: v[1:] for k, v in b.items()}, box, cfg, units=[[0]])
+    assert torch.equal(both["rot"][1], alone["rot"][0]) and torch.equal(both["trans"][1], alone["trans"][0])
+    assert all(torch.equal(state[k], v) for k, v in net.state_dict().items())   # the net is handed back unchanged
+    leaky = dataclasses.replace(cfg, tta=dataclasses.replace(cfg.tta, reset=False))
+    chained = tta_predict(net, disc, b, box, leaky, units=[[0], [1]])
+    assert not torch.equal(chained["rot"][1], alone["rot"][0])
+    plain = tta_predict(net, disc, b, box, dataclasses.replace(cfg, tta=TTAConfig(steps=0)))
+    assert not torch.equal(plain["rot"], both["rot"])                           # TTA did something
+
+
+def test_poisoned_ground_truth_leaves_tta_unchanged():
+    cfg = _config(params="norm", steps=2)
+    net, disc, box = _nets(cfg)
+    b = _cloud_batch(3)
+    gt = {"seg_slot": torch.randint(0, 5, (3, 128)), "nocs": torch.rand(3, 128, 3), "part_rot": torch.eye(3).repeat(3, 3, 1, 1),
+          "boxes": _boxes(3), "slot_valid": torch.ones(3, 3, dtype=torch.bool),
+          "slot_visible": torch.ones(3, 3, dtype=torch.bool), "part_center": torch.rand(3, 3, 3)}
+    clean = tta_predict(net, disc, {**b, **gt}, box, cfg)
+    poisoned = {**b, **{k: (torch.full_like(v, float("nan")) if v.is_floating_point() else torch.zeros_like(v))
+                        for k, v in gt.items()}}
+    assert set(poisoned) - set(INPUT_KEYS) == set(gt)
+    again = tta_predict(net, disc, poisoned, box, cfg)
+    for k in ("rot", "scale", "trans", "boxes"):
+        assert torch.equal(clean[k], again[k]), k
