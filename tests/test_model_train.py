@@ -232,6 +232,16 @@ def test_training_with_the_discriminator_and_eval_with_tta(store, tmp_path):
     CliRunner().invoke(main, ["train", str(cfg), "--no-progress"])
     r = CliRunner().invoke(main, ["eval", str(plain), str(store), "--at", "v1", "--tta"])
     assert r.exit_code == 2 and "holds no discriminator" in r.output
+    # the plug-in check: D trained alone against that frozen estimator; the estimator's weights do not move
+    r = CliRunner().invoke(main, ["train", str(cfg), "--no-progress", "--set", f"adv.estimator={plain}",
+                                  "--set", "name=plugin"])
+    assert r.exit_code == 0, r.output
+    est = torch.load(plain / "laptop" / "last" / "model.pt", weights_only=True)
+    plug = torch.load(tmp_path / "runs" / "plugin" / "laptop" / "last" / "model.pt", weights_only=True)
+    assert all(torch.equal(est["net"][k], plug["net"][k]) for k in est["net"]) and "disc" in plug
+    r = CliRunner().invoke(main, ["eval", str(tmp_path / "runs" / "plugin"), str(store), "--at", "v1", "--tta",
+                                  "--set", "tta.steps=1", "--out", str(tmp_path / "plug")])
+    assert r.exit_code == 0, r.output
 
 
 def test_oracle_is_exact_on_clean_depth(store):

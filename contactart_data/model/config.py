@@ -153,12 +153,17 @@ class AdvConfig:
     hidden: int = 128
     lr: float = 1e-4                 # Adam for D
     d_steps: int = 1                 # D updates per estimator step (D's step sees detached estimates)
+    # The plug-in check: a run folder of estimators trained without L_adv (its <category>/last); they stay
+    # frozen and only D trains, on their boxes against the ground truth. null = train jointly (weight > 0).
+    estimator: str | None = None
 
     def check(self) -> AdvConfig:
         if self.weight < 0 or not self.lr > 0 or self.d_steps < 1 or self.hidden < 1:
             raise ConfigError("adv.weight >= 0, adv.lr > 0, adv.d_steps >= 1, adv.hidden >= 1")
         if self.frame not in ("camera", "object"):
             raise ConfigError(f"adv.frame must be camera or object, got {self.frame!r}")
+        if self.estimator is not None and self.weight > 0:
+            raise ConfigError("adv.estimator (train D alone against a frozen estimator) needs adv.weight 0")
         return self
 
 

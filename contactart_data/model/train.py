@@ -110,9 +110,20 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
     mean_box = mean_nocs_box(train)
     opt = torch.optim.Adam(net.parameters(), lr=t.lr, weight_decay=t.weight_decay)
     disc, opt_d = None, None
-    if config.adv.weight > 0:
+    frozen = config.adv.estimator is not None
+    if frozen:                           # the plug-in check: a trained estimator, frozen; only D learns
+        from contactart_data.model.checkpoint import load_checkpoint
+
+        net, mean_box, est_cfg, est_meta = load_checkpoint(Path(config.adv.estimator) / category)
+        if est_cfg.net != config.net or est_cfg.method != config.method:
+            raise ContactArtError(f"adv.estimator {config.adv.estimator}: its net or method differs from this "
+                                  f"config's; copy them from its config.yaml")
+        net = net.to(device)
+        for q in net.parameters():
+            q.requires_grad_(False)
+    if config.adv.weight > 0 or frozen:
         if config.method != "contactart":
-            raise ContactArtError("adv.weight > 0 needs method contactart (differentiable boxes)")
+            raise ContactArtError("a discriminator needs method contactart (differentiable boxes)")
         torch.manual_seed(stable_seed("init-disc", t.seed))
         disc = BoxDiscriminator(p, config.adv.hidden, config.adv.frame).to(device)
         opt_d = torch.optim.Adam(disc.parameters(), lr=config.adv.lr, betas=(0.5, 0.999))
@@ -130,7 +141,10 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
                  "train_instances": train.dataset["instances"], "val_instances": val.dataset["instances"],
                  "train_samples": len(train), "parameters": count_parameters(net),
                  "package_version": __version__, "git_commit": git_commit()}
-    net.train()
+    if frozen:
+        meta_base["estimator"] = {"path": str(config.adv.estimator), "step": est_meta.get("step"),
+                                  "git_commit": est_meta.get("git_commit")}
+    net.train(not frozen)
     val_metrics: dict[str, Any] | None = None
     end = t.steps if stop_after is None else min(t.steps, step + stop_after)
     bar = _Bar(progress, category, step, t.steps, log)
@@ -153,7 +167,10 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
                 group["lr"] = learning_rate(config, step)
             out = net(batch["points"])
             loss, parts = pose_loss(out, batch, config.loss)
-            if disc is not None:
+            if frozen:
+                fake = differentiable_boxes(out, batch["points"], mean_box.to(device)).detach()
+                mask = batch["slot_valid"] & (slot_point_counts(batch) >= MIN_POINTS)
+            elif disc is not None:
                 fake = differentiable_boxes(out, batch["points"], mean_box.to(device))
                 mask = batch["slot_valid"] & (slot_point_counts(batch) >= MIN_POINTS)
                 l_adv = adv_loss(disc(fake, mask))
@@ -163,9 +180,10 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
             if not math.isfinite(parts["total"]):
                 raise ContactArtError(f"{category}: the loss is {parts['total']} at step {step}; lower train.lr "
                                       f"(now {t.lr})")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            if not frozen:
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
             if disc is not None:
                 for _ in range(config.adv.d_steps):       # D sees the estimates detached (Eq 2)
                     l_d = d_loss(disc(batch["boxes"], mask), disc(fake.detach(), mask))
