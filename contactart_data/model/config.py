@@ -19,6 +19,7 @@ import yaml
 
 from contactart_data.conventions.categories import CATEGORIES
 from contactart_data.conventions.labelsets import DEPTH_KINDS
+from contactart_data.conventions.overrides import set_dotted
 from contactart_data.errors import ContactArtError
 
 METHODS = ("contactart", "ancsh")
@@ -274,24 +275,6 @@ def config_from_dict(values: dict[str, Any]) -> ModelConfig:
         raise ConfigError(f"bad config: {exc}") from None
 
 
-def set_dotted(values: dict[str, Any], assignment: str) -> None:
-    """Apply one `key.sub=value` override (the value is YAML) to a config mapping in place."""
-    if "=" not in assignment:
-        raise ConfigError(f"--set {assignment!r}: use key.subkey=value")
-    key, raw = assignment.split("=", 1)
-    try:
-        value = yaml.safe_load(raw)
-    except yaml.YAMLError:
-        raise ConfigError(f"--set {assignment!r}: the value is not valid YAML") from None
-    node = values
-    parts = key.strip().split(".")
-    for part in parts[:-1]:
-        if not isinstance(node.get(part), dict):
-            node[part] = {}
-        node = node[part]
-    node[parts[-1]] = value
-
-
 def load_config(path: str | os.PathLike, overrides: list[str] | tuple[str, ...] = ()) -> ModelConfig:
     """Read a model config YAML file and apply `--set` overrides."""
     path = Path(path)
@@ -305,7 +288,7 @@ def load_config(path: str | os.PathLike, overrides: list[str] | tuple[str, ...] 
         raise ConfigError(f"{path}: a model config is a mapping")
     values = copy.deepcopy(values)
     for assignment in overrides:
-        set_dotted(values, assignment)
+        set_dotted(values, assignment, ConfigError)
     try:
         return config_from_dict(values)
     except ConfigError as exc:

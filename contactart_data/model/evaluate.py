@@ -16,11 +16,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from contactart_data.conventions.overrides import set_dotted
 from contactart_data.conventions.seeds import stable_seed
 from contactart_data.conventions.slots import SEG_FIRST_PART, slot_names
 from contactart_data.errors import ContactArtError
 from contactart_data.model.checkpoint import CheckpointError, find_checkpoints, load_checkpoint
-from contactart_data.model.config import ModelConfig, PoseConfig, config_from_dict, set_dotted
+from contactart_data.model.config import ConfigError, ModelConfig, PoseConfig, config_from_dict
 from contactart_data.model.data import Samples, load_samples
 from contactart_data.model.estimator import PartPoseNet, predict, recover_poses
 from contactart_data.model.metrics import MIN_POINTS, TABLE_METRICS, average_row, pair_metrics, summarise
@@ -214,7 +215,7 @@ def _with(config: ModelConfig, overrides: list[str] | tuple[str, ...]) -> ModelC
         return config
     d = config.to_dict()
     for a in overrides:
-        set_dotted(d, a)
+        set_dotted(d, a, ConfigError)
     return config_from_dict(d)
 
 

@@ -14,6 +14,7 @@ from typing import Any, TypeVar
 import jsonschema
 import yaml
 
+from contactart_data.conventions.overrides import set_dotted
 from contactart_data.errors import ContactArtError
 from contactart_data.store.schema import load_json_schema
 
@@ -23,23 +24,6 @@ class RecipeError(ContactArtError):
 
 
 T = TypeVar("T")
-
-
-def _set_dotted(recipe: dict, assignment: str) -> None:
-    if "=" not in assignment:
-        raise RecipeError(f"--set {assignment!r}: use key.subkey=value")
-    key, raw = assignment.split("=", 1)
-    try:
-        value = yaml.safe_load(raw)
-    except yaml.YAMLError:
-        raise RecipeError(f"--set {assignment!r}: the value is not valid YAML") from None
-    node = recipe
-    parts = key.strip().split(".")
-    for part in parts[:-1]:
-        if not isinstance(node.get(part), dict):
-            node[part] = {}
-        node = node[part]
-    node[parts[-1]] = value
 
 
 def load_recipe(path: str | os.PathLike, overrides: list[str] = ()) -> dict[str, Any]:
@@ -55,7 +39,7 @@ def load_recipe(path: str | os.PathLike, overrides: list[str] = ()) -> dict[str,
         raise RecipeError(f"{path}: a recipe is a mapping of stages")
     recipe = copy.deepcopy(recipe)
     for assignment in overrides:
-        _set_dotted(recipe, assignment)
+        set_dotted(recipe, assignment, RecipeError)
     validator = jsonschema.Draft202012Validator(load_json_schema("recipe.schema.json"))
     errors = sorted(validator.iter_errors(recipe), key=lambda e: list(e.absolute_path))
     if errors:

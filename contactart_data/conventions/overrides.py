@@ -1,0 +1,28 @@
+"""The `--set key.sub=value` syntax that recipes (`contactart run`) and model configs (`contactart train`) share:
+the value is YAML, the key a dotted path into the mapping, made where missing."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import yaml
+
+from contactart_data.errors import ContactArtError
+
+
+def set_dotted(values: dict[str, Any], assignment: str, error: type[ContactArtError] = ContactArtError) -> None:
+    """Apply one `key.sub=value` override to `values` in place; a malformed one raises `error`."""
+    if "=" not in assignment:
+        raise error(f"--set {assignment!r}: use key.subkey=value")
+    key, raw = assignment.split("=", 1)
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise error(f"--set {assignment!r}: the value is not valid YAML") from None
+    node = values
+    parts = key.strip().split(".")
+    for part in parts[:-1]:
+        if not isinstance(node.get(part), dict):
+            node[part] = {}
+        node = node[part]
+    node[parts[-1]] = value
