@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -152,3 +153,21 @@ def test_stable_rng_matches_numpy_seed_sequence():
     a = stable_rng(5, "ep", 2, "stereo").random(4)
     b = np.random.default_rng([5, zlib.crc32(b"ep"), 2, zlib.crc32(b"stereo")]).random(4)
     assert np.array_equal(a, b)
+
+
+def test_set_dotted_is_shared_by_recipes_and_model_configs(tmp_path):
+    from contactart_data.conventions.overrides import set_dotted
+    from contactart_data.model.config import ConfigError, load_config
+    from contactart_data.recipe.run import RecipeError, load_recipe
+
+    values = {"a": {"b": 1}, "c": 2}
+    set_dotted(values, "a.x.y=[1, 2]")
+    set_dotted(values, "c.d=on")
+    assert values == {"a": {"b": 1, "x": {"y": [1, 2]}}, "c": {"d": True}}
+    repo = Path(__file__).resolve().parents[1]
+    recipe, model = repo / "recipes" / "quickstart.yaml", repo / "recipes" / "model" / "estimator.yaml"
+    for load, error in ((load_recipe, RecipeError), (load_config, ConfigError)):
+        with pytest.raises(error, match="use key.subkey=value"):
+            load(recipe if load is load_recipe else model, ["record.fps"])
+        with pytest.raises(error, match="not valid YAML"):
+            load(recipe if load is load_recipe else model, ["train.steps=[1"])
