@@ -16,7 +16,9 @@ import torch
 from contactart_data.conventions.labelsets import pointcloud_set_name
 from contactart_data.conventions.seeds import stable_rng
 from contactart_data.conventions.slots import slot_names
+from contactart_data.errors import ContactArtError
 from contactart_data.loaders import PointCloudDataset
+from contactart_data.model.geometry import box_from_extents
 
 # The sample keys a model uses (docs/loaders.md gives shapes, frames and units), and those `RotateUp` needs
 # besides them to move a sample consistently.
@@ -75,8 +77,6 @@ def load_samples(path: str, category: str, split: str, *, version: str | None, d
     ds = PointCloudDataset(path, split=split, version=version, categories=[category], depth=depth,
                            points=points, threshold=threshold)
     if len(ds) == 0:
-        from contactart_data.errors import ContactArtError
-
         raise ContactArtError(f"{path} at {version or 'main'} has no {category} samples in split {split!r} "
                               f"(instances per split: `contactart info {path}`)")
     cols: dict[str, list] = {k: [] for k in KEYS + AUGMENT_KEYS}
@@ -110,7 +110,5 @@ def mean_nocs_box(samples: Samples) -> torch.Tensor:
     b, v = boxes[first].double(), valid[first].double()                 # one row per instance
     n = v.sum(0)                                                         # (P,)
     mean = (b * v[..., None, None]).sum(0) / n.clamp_min(1)[..., None, None]
-    from contactart_data.model.geometry import box_from_extents
-
     unit = box_from_extents(torch.ones(3, dtype=torch.float64))
     return torch.where((n > 0)[:, None, None], mean, unit).float()

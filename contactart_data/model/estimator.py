@@ -20,6 +20,7 @@ from torch import nn
 from contactart_data.conventions.slots import SEG_FIRST_PART
 from contactart_data.model.config import LossConfig, ModelConfig, NetConfig, PoseConfig
 from contactart_data.model.geometry import (
+    box_from_extents,
     posed_boxes,
     ransac_scale_translation,
     ransac_umeyama,
@@ -115,6 +116,17 @@ def recover_poses(points: torch.Tensor, nocs: torch.Tensor, weights: torch.Tenso
     return {"rot": rot, "scale": s, "trans": t, "boxes": boxes, "center": boxes.mean(-2)}
 
 
+def slot_members(seg_slot: torch.Tensor, num_slots: int, n_valid: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, P, N) bool: point n is labelled slot k (`seg_slot` (B, N) in the loaders' labels: 0 background,
+    1 hand, 2 + k slot k), counting only the first `n_valid` points when given (the rest repeat them)."""
+    slots = torch.arange(num_slots, device=seg_slot.device)[None, :, None]
+    member = (seg_slot - SEG_FIRST_PART).unsqueeze(1) == slots
+    if n_valid is not None:
+        member = member & (torch.arange(seg_slot.shape[1], device=seg_slot.device)[None, None]
+                           < n_valid[:, None, None])
+    return member
+
+
 def canonical_boxes(out: dict[str, torch.Tensor], mean_box: torch.Tensor, pose: PoseConfig) -> torch.Tensor:
     """(B, P, 8, 3) NOCS boxes: the category's mean box, or the min/max of the predicted NOCS of the points
     segmented as the part (the mean box where a part has fewer than 8 such points)."""
@@ -122,11 +134,8 @@ def canonical_boxes(out: dict[str, torch.Tensor], mean_box: torch.Tensor, pose: 
     mean = mean_box.to(out["nocs"]).expand(b, -1, -1, -1)
     if pose.box == "category_mean":
         return mean
-    from contactart_data.model.geometry import box_from_extents
-
-    label = out["seg_logits"].argmax(-1) - SEG_FIRST_PART                  # (B, N)
     nocs = slot_nocs(out["nocs"])                                          # (B, P, N, 3)
-    member = label.unsqueeze(1) == torch.arange(p, device=label.device)[None, :, None]
+    member = slot_members(out["seg_logits"].argmax(-1), p)
     big = torch.finfo(nocs.dtype).max
     lo = torch.where(member[..., None], nocs, big).amin(2)
     hi = torch.where(member[..., None], nocs, -big).amax(2)
@@ -188,12 +197,7 @@ __all__: list[Any] = ["PartPoseNet", "build_net", "canonical_boxes", "count_para
 def predicted_visible(out: dict[str, torch.Tensor], n_valid: torch.Tensor | None = None,
                       min_points: int = 10) -> torch.Tensor:
     """(B, P) bool: slot k holds >= min_points of the points segmented by the network (no ground truth)."""
-    label = out["seg_logits"].argmax(-1) - SEG_FIRST_PART                  # (B, N)
-    p = out["nocs"].shape[2]
-    member = label.unsqueeze(1) == torch.arange(p, device=label.device)[None, :, None]
-    if n_valid is not None:
-        member = member & (torch.arange(label.shape[1], device=label.device)[None, None] < n_valid[:, None, None])
-    return member.sum(-1) >= min_points
+    return slot_members(out["seg_logits"].argmax(-1), out["nocs"].shape[2], n_valid).sum(-1) >= min_points
 
 
 def differentiable_boxes(out: dict[str, torch.Tensor], points: torch.Tensor, mean_box: torch.Tensor

@@ -18,12 +18,12 @@ import torch
 
 from contactart_data.conventions.overrides import set_dotted
 from contactart_data.conventions.seeds import stable_seed
-from contactart_data.conventions.slots import SEG_FIRST_PART, slot_names
+from contactart_data.conventions.slots import slot_names
 from contactart_data.errors import ContactArtError
 from contactart_data.model.checkpoint import CheckpointError, find_checkpoints, load_checkpoint
 from contactart_data.model.config import ConfigError, ModelConfig, PoseConfig, config_from_dict
 from contactart_data.model.data import Samples, load_samples
-from contactart_data.model.estimator import PartPoseNet, predict, recover_poses
+from contactart_data.model.estimator import PartPoseNet, predict, recover_poses, slot_members
 from contactart_data.model.metrics import MIN_POINTS, TABLE_METRICS, average_row, pair_metrics, summarise
 
 # The paper's Tab 2 (HOI4D, real data; trained on ContactArt unless named), for reference beside ours. Its
@@ -43,10 +43,7 @@ PAPER_HOI4D = {
 
 def slot_point_counts(batch: dict[str, torch.Tensor]) -> torch.Tensor:
     """(B, P): the points of each slot among the first n_valid (the rest repeat them)."""
-    seg, n_valid = batch["seg_slot"], batch["n_valid"]
-    p = batch["slot_valid"].shape[1]
-    first = torch.arange(seg.shape[1])[None] < n_valid[:, None]
-    return torch.stack([((seg == SEG_FIRST_PART + k) & first).sum(1) for k in range(p)], 1)
+    return slot_members(batch["seg_slot"], batch["slot_valid"].shape[1], batch["n_valid"]).sum(-1)
 
 
 def _pairs(res: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -127,8 +124,7 @@ def evaluate_oracle(samples: Samples, pose: PoseConfig | None = None) -> dict[st
     pose = pose or PoseConfig()
     t = samples.tensors
     p = t["slot_valid"].shape[1]
-    seg = t["seg_slot"]
-    w = torch.stack([(seg == SEG_FIRST_PART + k) for k in range(p)], 1).double()
+    w = slot_members(t["seg_slot"], p).double()
     nocs = t["nocs"].double().unsqueeze(1).expand(-1, p, -1, -1)
     res = recover_poses(t["points"].double(), nocs, w, t["part_rot"].double(), t["nocs_box"].double(), pose,
                         torch.Generator().manual_seed(stable_seed("ransac", 0)))

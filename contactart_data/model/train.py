@@ -144,6 +144,7 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
     if frozen:
         meta_base["estimator"] = {"path": str(config.adv.estimator), "step": est_meta.get("step"),
                                   "git_commit": est_meta.get("git_commit")}
+    box_on_device = mean_box.to(device)
     net.train(not frozen)
     val_metrics: dict[str, Any] | None = None
     end = t.steps if stop_after is None else min(t.steps, step + stop_after)
@@ -167,12 +168,10 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
                 group["lr"] = learning_rate(config, step)
             out = net(batch["points"])
             loss, parts = pose_loss(out, batch, config.loss)
-            if frozen:
-                fake = differentiable_boxes(out, batch["points"], mean_box.to(device)).detach()
+            if disc is not None:                          # frozen: no parameter of `out` takes a gradient
+                fake = differentiable_boxes(out, batch["points"], box_on_device)
                 mask = batch["slot_valid"] & (slot_point_counts(batch) >= MIN_POINTS)
-            elif disc is not None:
-                fake = differentiable_boxes(out, batch["points"], mean_box.to(device))
-                mask = batch["slot_valid"] & (slot_point_counts(batch) >= MIN_POINTS)
+            if disc is not None and not frozen:
                 l_adv = adv_loss(disc(fake, mask))
                 loss = loss + config.adv.weight * l_adv
                 parts["adv"] = float(l_adv.detach())
