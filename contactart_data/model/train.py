@@ -51,10 +51,12 @@ def learning_rate(config: ModelConfig, step: int) -> float:
     return t.lr_final + 0.5 * (t.lr - t.lr_final) * (1.0 + math.cos(math.pi * min(step, t.steps) / t.steps))
 
 
-def _resume(run_dir: Path, config: ModelConfig) -> tuple[Path | None, int]:
+def _resume(run_dir: Path, config: ModelConfig) -> tuple[Path | None, int, dict[str, Any] | None]:
+    """The newest checkpoint of run_dir, its step and its training state (optimisers), after checking that it
+    was written by this config; (None, 0, None) for a new run."""
     last = run_dir / LAST
     if not last.exists():
-        return None, 0
+        return None, 0, None
     import yaml
 
     ckpt = last.resolve()
@@ -71,8 +73,8 @@ def _resume(run_dir: Path, config: ModelConfig) -> tuple[Path | None, int]:
         diff = [k for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)]
         raise ContactArtError(f"{run_dir} holds a run of another config (differs in {', '.join(diff[:3])}); "
                               f"use another name= or runs_dir=, or delete {run_dir}")
-    state = torch.load(ckpt / "train_state.pt", map_location="cpu", weights_only=True)
-    return ckpt, int(state["step"])
+    state = torch.load(ckpt / "train_state.pt", map_location=config.device(), weights_only=True)
+    return ckpt, int(state["step"]), state
 
 
 def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
@@ -93,7 +95,7 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
     (benchmarks/model_bench.py times the loop with it)."""
     torch.set_num_threads(config.train.threads)
     run_dir = config.run_dir(category)
-    ckpt, step = _resume(run_dir, config)
+    ckpt, step, train_state = _resume(run_dir, config)
     t = config.train
     if ckpt is not None and step >= t.steps:
         log(f"{category}: finished at step {step}: {ckpt}")
@@ -130,7 +132,6 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
     if ckpt is not None:
         state = torch.load(ckpt / "model.pt", map_location=device, weights_only=True)
         net.load_state_dict(state["net"])
-        train_state = torch.load(ckpt / "train_state.pt", map_location=device, weights_only=True)
         opt.load_state_dict(train_state["optimizer"])
         if disc is not None:
             disc.load_state_dict(state["disc"])
