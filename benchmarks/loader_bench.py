@@ -25,6 +25,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import statistics
 import subprocess
 import sys
@@ -149,15 +150,17 @@ def ceiling_child(path: str, points: int, repeats: int, split: str = "all") -> d
 
 
 def loader_child(path: str, points: int, workers: int, order: str, batch: int, epochs: int, window: int,
-                 split: str = "all", max_batches: int = 0, cache_sets: int = 0) -> dict:
+                 split: str = "all", max_batches: int = 0, cache_sets: int = 0, cache_dir: str | None = None) -> dict:
     """One DataLoader, `epochs` passes: the first cold (worker start and all reads), the others warm; each pass
-    stops after `max_batches` batches when that is > 0; `cache_sets` > 0 overrides the dataset's default."""
+    stops after `max_batches` batches when that is > 0; `cache_sets` > 0 overrides the dataset's default;
+    `cache_dir`: the on-disk set cache (loaders/setcache.py)."""
     import torch
 
     from contactart_data import PointCloudDataset
     from contactart_data.loaders.sampler import BlockShuffleSampler
 
-    ds = PointCloudDataset(path, split=split, points=points, **({"cache_sets": cache_sets} if cache_sets else {}))
+    ds = PointCloudDataset(path, split=split, points=points, cache_dir=cache_dir,
+                           **({"cache_sets": cache_sets} if cache_sets else {}))
     kw: dict = {"shuffle": False}
     sampler = None
     if order == "shuffled":
@@ -251,6 +254,9 @@ def main() -> None:
     ap.add_argument("--shuffled-batches", type=int, default=40,
                     help="uniformly shuffled passes stop after this many batches (0: whole passes)")
     ap.add_argument("--workers", default="0,1,2")
+    ap.add_argument("--set-cache", action="store_true",
+                    help="also measure the on-disk set cache: a first pass that writes it (emptied before), then "
+                         "a fresh process that reads it")
     ap.add_argument("--orders", default=",".join(ORDERS))
     args = ap.parse_args()
     tmp = None
@@ -264,18 +270,25 @@ def main() -> None:
     workers = [int(w) for w in args.workers.split(",")]
     orders = [o for o in args.orders.split(",") if o]
     ceilings: list[float] = []
-    runs: dict[tuple[int, str], list[dict]] = {(w, o): [] for w in workers for o in orders}
+    sources = ("store", "cache-write", "cache-read") if args.set_cache else ("store",)
+    runs: dict[tuple[int, str, str], list[dict]] = {(w, o, src): [] for w in workers for o in orders for src in sources}
+    cache_dir = tempfile.mkdtemp(prefix="contactart-set-cache-")
     load = [os.getloadavg()[0]]
     for r in range(args.repeats):
         c = _child("ceiling", path=path, points=args.points, repeats=3, split=args.split)
         ceilings.append(c["samples"] / statistics.median(c["seconds"]))
-        combos = list(runs)
+        combos = [(w, o) for w in workers for o in orders]
         for w, o in combos[r % len(combos):] + combos[: r % len(combos)]:  # rotate the order across repeats
-            runs[(w, o)].append(_child("loader", path=path, points=args.points, workers=w, order=o,
-                                       batch=args.batch, epochs=args.epochs, window=args.window,
-                                       split=args.split, max_batches=args.shuffled_batches if o == "shuffled" else 0,
-                                       cache_sets=args.cache_sets))
+            for src in sources:  # cache-write empties the cache first; cache-read reads what it wrote
+                if src == "cache-write":
+                    shutil.rmtree(cache_dir, ignore_errors=True)
+                runs[(w, o, src)].append(_child(
+                    "loader", path=path, points=args.points, workers=w, order=o, batch=args.batch, epochs=args.epochs,
+                    window=args.window, split=args.split, max_batches=args.shuffled_batches if o == "shuffled" else 0,
+                    cache_sets=args.cache_sets, cache_dir=None if src == "store" else cache_dir))
         load.append(os.getloadavg()[0])
+    cache_mb = sum(f.stat().st_size for f in Path(cache_dir).rglob("*") if f.is_file()) / 1e6
+    shutil.rmtree(cache_dir, ignore_errors=True)
     ceiling = statistics.median(ceilings)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load (1 min) "
           f"{min(load):.1f}-{max(load):.1f}; store {path}, split {args.split}")
@@ -284,16 +297,18 @@ def main() -> None:
           f"{args.epochs} passes, window {args.window}, cache_sets {runs_cache(runs)}, medians of {args.repeats}")
     print(f"raw ceiling (Blosc decode of the fetched bytes, 1 process): {ceiling:.0f} samples/s "
           f"(runs {', '.join(f'{x:.0f}' for x in ceilings)})")
-    print("| order | workers | start | first batch s | cold samples/s | cold / ceiling | warm samples/s "
+    if args.set_cache:
+        print(f"set cache after the last run: {cache_mb:.1f} MB on disk")
+    print("| order | workers | source | start | first batch s | cold samples/s | cold / ceiling | warm samples/s "
           "| warm / ceiling | set reads cold / warm |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for (w, o), rs in runs.items():
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for (w, o, src), rs in runs.items():
         cold = statistics.median(n / s for x in rs for n, s in x["passes"][:1])
         warm = statistics.median(n / s for x in rs for n, s in x["passes"][1:]) if args.epochs > 1 else float("nan")
         first = statistics.median(x["first_batch_s"] for x in rs)
         reads = rs[0]["set_reads"]
         label = f"{o} (first {args.shuffled_batches} batches)" if o == "shuffled" and args.shuffled_batches else o
-        print(f"| {label} | {w} | {rs[0]['context']} | {first:.2f} | {cold:.0f} | {cold / ceiling:.2f} | {warm:.0f} | "
+        print(f"| {label} | {w} | {src} | {rs[0]['context']} | {first:.2f} | {cold:.0f} | {cold / ceiling:.2f} | {warm:.0f} | "
               f"{warm / ceiling:.2f} | {reads[0]} / {'-'.join(str(x) for x in sorted(set(reads[1:])))} |")
     if tmp is not None:
         tmp.cleanup()

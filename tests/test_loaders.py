@@ -386,3 +386,81 @@ def test_crop_box_is_returned(store):
     # every point's pixel lies inside the crop
     u, w = s["pixel"][: int(s["n_valid"])] % OPTS.width, s["pixel"][: int(s["n_valid"])] // OPTS.width
     assert ((u >= x0) & (u < x1) & (w >= y0) & (w < y1)).all()
+
+
+def _batches(ds, order, size=7):
+    return [collate(ds.__getitems__(order[i:i + size])) for i in range(0, len(order), size)]
+
+
+def test_batched_assembly_equals_per_sample(store):
+    """`__getitems__` (what the DataLoader calls) builds a batch from its sets' rows: the same keys, dtypes and
+    values as collating sample by sample, also for batches that mix laptops (P 2, J 1) and drawers (more
+    slots and joints), through a custom collate_fn, and through 2 workers."""
+    ds = _pc(store, depth="stereo")
+    order = np.random.default_rng(0).permutation(len(ds)).tolist()
+    mixed = 0
+    for i in range(0, len(order), 7):
+        ids = order[i:i + 7]
+        fast, slow = collate(ds.__getitems__(ids)), collate([ds[j] for j in ids])
+        assert list(fast) == list(slow)
+        _same([fast], [slow])
+        for k, v in fast.items():
+            if isinstance(v, torch.Tensor):
+                assert v.dtype == slow[k].dtype and v.is_contiguous(), k
+        mixed += len(set(fast["category_name"])) > 1
+    assert mixed >= 3, "the shuffled batches should mix categories"
+    custom = torch.utils.data.default_collate(ds.__getitems__(order[:5]))  # still reads as a list of samples
+    assert torch.equal(custom["part_rot"], collate([ds[j] for j in order[:5]])["part_rot"])
+    zero = _drain(ds.dataloader(batch_size=7, sampler=order, num_workers=0))  # a list is a sampler
+    two = _drain(ds.dataloader(batch_size=7, sampler=order, num_workers=2))
+    _same(zero, two)
+    assert all(isinstance(b, dict) for b in two)
+
+
+def test_read_arrays_equals_zarr(store):
+    """The store's one-request read of many arrays: equal values, dtypes and shapes to reading each through
+    zarr, writable, for single-chunk label arrays and (through zarr) sharded images; one-line errors."""
+    from contactart_data.errors import MissingArrayError
+
+    ds = Dataset.open(store)
+    ep = ds.episode(ds.episode_ids()[0])
+    names = [f"labels/{s}/{a}" for s in ep.label_sets() for a in ep.label_arrays(s)]
+    names += [f"views/0/{a}" for a in ep.view_arrays("0")] + ["sim/qpos"]
+    got = ep.read_arrays(names)
+    assert list(got) == names
+    for n in names:
+        want = ep[n]
+        assert got[n].dtype == want.dtype and got[n].shape == want.shape and np.array_equal(got[n], want), n
+        assert got[n].flags.writeable, n
+    with pytest.raises(MissingArrayError, match="no array labels/nope"):
+        ep.read_arrays([names[0], "labels/nope/points"])
+
+
+def test_set_cache_serves_the_same_samples(store, tmp_path):
+    """`cache_dir`: the first pass writes one file per label set; a new dataset then reads every sample from
+    those files without opening the store, with identical values; a damaged or truncated file is a miss
+    (re-read from the store and rewritten), never wrong values."""
+    from contactart_data.loaders import setcache
+
+    cache = tmp_path / "cache"
+    plain = _pc(store, depth="stereo")
+    order = list(range(len(plain)))
+    ref = _batches(plain, order)
+    _same(ref, _batches(_pc(store, depth="stereo", cache_dir=cache), order))
+    files = sorted(cache.rglob("*.caset"))
+    sets = {(int(k), int(v)) for k, v, _ in plain.samples}
+    assert len(files) == len(sets) and all(f.parent.parent.name == plain.snapshot_id for f in files)
+    again = _pc(store, depth="stereo", cache_dir=cache)
+    _same(ref, _batches(again, order))
+    assert again._ds is None  # every set came from the cache
+    flipped, cut = files[0], files[1]
+    data = bytearray(flipped.read_bytes())
+    data[-100] ^= 0xFF
+    flipped.write_bytes(bytes(data))
+    cut.write_bytes(cut.read_bytes()[:-8])
+    names = again._set_arrays
+    assert setcache.read_set(flipped, names) is None and setcache.read_set(cut, names) is None
+    third = _pc(store, depth="stereo", cache_dir=cache)
+    _same(ref, _batches(third, order))
+    assert third._ds is not None  # the two damaged sets were read from the store ...
+    assert setcache.read_set(flipped, names) is not None and setcache.read_set(cut, names) is not None  # ... and rewritten

@@ -22,9 +22,10 @@ TINY = {
     "seed": 0,
     "assets": {"categories": ["laptop"], "instances": 1},
     "record": {"operator": "scripted", "episodes_per_instance": 3, "fps": 5},
-    # 4 views: render + label after the record stage last long enough (seconds) for the SIGINT test to land in
-    # them; with 1 view at 64x48 the run once finished between two polls of a fresh-clone CI run.
-    "render": {"views": 4, "width": 96, "height": 72, "stereo": "none"},
+    # 8 views: render + label after the record stage last long enough (seconds) for the SIGINT test to land in
+    # them; with 1 view at 64x48 the run once finished between two polls of a fresh-clone CI run, and with 4
+    # views once when the machine was loaded (the SIGINT landed during exit, return code 0).
+    "render": {"views": 8, "width": 96, "height": 72, "stereo": "none"},
     "label": {"threshold": 0.005, "points": 128, "depth": "clean", "surface_samples": 4096},
     "tag": "v1",
 }
@@ -82,7 +83,7 @@ def test_run_resumes_after_sigint(tmp_path):
     assert ds.episode_ids() == before  # same episodes, no duplicates
     assert "v1" in ds.tags()
     info = ds.info()
-    assert info["views"] == 12  # 3 episodes x 4 views
+    assert info["views"] == 24  # 3 episodes x 8 views
     for eid in ds.episode_ids():
         sets = ds.episode(eid).label_sets()
         assert "object_s4096_t5mm" in sets and "pc_v0_clean_n128_t5mm" in sets

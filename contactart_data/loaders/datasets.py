@@ -16,6 +16,7 @@ import torch
 from contactart_data.conventions.slots import SEG_FIRST_PART, seg_to_slot, slot_names
 from contactart_data.conventions.splits import SPLITS
 from contactart_data.errors import ContactArtError
+from contactart_data.loaders import setcache
 from contactart_data.loaders.index import (
     JOINT_NONE,
     StoreIndex,
@@ -85,6 +86,7 @@ class _StoreDataset(torch.utils.data.Dataset):
         split_fractions: tuple[float, float, float] | None = None,
         seed: int = 0,
         cache_sets: int = 64,
+        cache_dir: str | os.PathLike | None = None,
     ):
         if depth not in ("stereo", "clean"):
             raise ContactArtError(f"depth must be 'stereo' or 'clean', got {depth!r}")
@@ -93,6 +95,8 @@ class _StoreDataset(torch.utils.data.Dataset):
         self.path = str(Path(path))
         self.depth, self.points, self.threshold = depth, int(points), float(threshold)
         self.transform, self.seed, self.epoch, self.cache_sets = transform, int(seed), 0, int(cache_sets)
+        # A folder for the on-disk set cache (loaders/setcache.py), or None to read every set from the store.
+        self.cache_dir = None if cache_dir is None else str(Path(cache_dir).expanduser())
         index = build_index_safely(self.path, version, functools.partial(set_name, depth, self.points,
                                                                          self.threshold))
         self.index: StoreIndex = index
@@ -126,12 +130,14 @@ class _StoreDataset(torch.utils.data.Dataset):
         self._ds = None
         self._pid: int | None = None
         self._cache: OrderedDict = OrderedDict()
+        self._layout: list[tuple[str, np.dtype, tuple[int, ...], int, int]] | None = None
         self._readers: dict[int, Any] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle without store handles or caches: the receiving process reopens at the same snapshot."""
         state = self.__dict__.copy()
-        state["_ds"], state["_pid"], state["_cache"], state["_readers"] = None, None, OrderedDict(), {}
+        state["_ds"], state["_pid"], state["_cache"], state["_readers"], state["_layout"] = (
+            None, None, OrderedDict(), {}, None)
         return state
 
     def _store(self):
@@ -152,76 +158,54 @@ class _StoreDataset(torch.utils.data.Dataset):
         """Change the augmentation seed per epoch (reaches workers created after the call)."""
         self.epoch = int(epoch)
 
-    def _label_set(self, k: int, view: str) -> dict[str, np.ndarray]:
-        """All frames of one label set, decoded once per process and kept in an LRU of `cache_sets` sets."""
+    def _read_set(self, k: int, view: str) -> dict[str, np.ndarray]:
+        """The stored arrays of one label set: from the set cache on disk when `cache_dir` holds it, else from
+        the store in one request (written to the cache then)."""
+        name = self.index.label_sets[(k, view)]
+        cached = None
+        if self.cache_dir is not None:
+            cached = setcache.set_path(self.cache_dir, self.snapshot_id, self.index.episodes[k].episode_id, name,
+                                       self._set_arrays)
+            arrays = setcache.read_set(cached, self._set_arrays)
+            if arrays is not None:
+                return arrays
+        read = self._episode(k).read_arrays([f"labels/{name}/{a}" for a in self._set_arrays])
+        arrays = {a: read[f"labels/{name}/{a}"] for a in self._set_arrays}
+        if cached is not None:
+            setcache.write_set(cached, arrays)
+        return arrays
+
+    _set_arrays: tuple[str, ...] = PC_ARRAYS
+    _with_points = True  # whether samples carry the point cloud (PointCloudDataset) or only its GT
+
+    def _set_rows(self, k: int, view: str) -> np.ndarray:
+        """Every sample key of every frame of (episode k, view) as one uint8 matrix [T, row bytes], a row per
+        frame laid out by `self._layout` (`_row_layout`), built once per read of the set and kept in an LRU of
+        `cache_sets` sets. A batch is then one row gather per set it draws from, whatever its keys."""
         key = (k, view)
         hit = self._cache.get(key)
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        ep = self._episode(k)
-        name = self.index.label_sets[key]
-        arrays = {a: ep.array(f"labels/{name}/{a}")[...] for a in self._set_arrays}
-        self._cache[key] = arrays
+        framed = _set_keys(self.index.episodes[k], view, self._read_set(k, view), self.max_parts,
+                           self.max_joints, self._with_points)
+        if self._layout is None:
+            self._layout = _row_layout(framed, max(self.max_parts.values()), max(self.max_joints.values()))
+        rows = _pack_rows(framed, self._layout)
+        self._cache[key] = rows
         while len(self._cache) > self.cache_sets:
             self._cache.popitem(last=False)
-        return arrays
+        return rows
 
-    _set_arrays: tuple[str, ...] = PC_ARRAYS
-
-    def _frame(self, k: int, view: str, t: int, with_points: bool) -> dict[str, Any]:
+    def _frame(self, k: int, view: str, t: int) -> dict[str, Any]:
+        """The keys of one frame (writable copies), per-part and per-joint keys at the category's P and J."""
         e = self.index.episodes[k]
-        arrays = self._label_set(k, view)
-        P, J = self.max_parts[e.category], self.max_joints[e.category]
-        Jn = e.n_joints
+        row = self._set_rows(k, view)[t]
         s: dict[str, Any] = {}
-        if with_points:
-            s["points"] = arrays["points"][t]
-            s["seg"] = arrays["seg"][t].astype(np.int64)
-            s["nocs"] = arrays["nocs"][t]
-            s["contact"] = arrays["contact"][t]
-            s["contact_dist"] = arrays["contact_dist"][t].astype(np.float32)
-            s["pixel"] = arrays["pixel"][t].astype(np.int64)
-            s["n_valid"] = np.int64(arrays["valid"][t])
-
-        def pad(x: np.ndarray, n: int, axis_len: int) -> np.ndarray:
-            out = np.zeros((n, *x.shape[1:]), dtype=x.dtype)
-            out[:axis_len] = x
-            return out
-
-        # Per-part keys in slot order: link l fills slot e.link_slots[l]; empty slots stay zero, slot_valid False.
-        slot, link = e.link_slots[e.link_slots >= 0], np.flatnonzero(e.link_slots >= 0)
-
-        def by_slot(x: np.ndarray) -> np.ndarray:
-            out = np.zeros((P, *x.shape[1:]), dtype=x.dtype)
-            out[slot] = x[link]
-            return out
-
-        if with_points:
-            s["seg_slot"] = seg_to_slot(s["seg"], e.link_slots)
-            n = int(s["n_valid"])
-            s["slot_visible"] = np.isin(np.arange(P) + SEG_FIRST_PART, s["seg_slot"][:n])
-        s["part_rot"] = by_slot(arrays["part_rot"][t])
-        s["part_trans"] = by_slot(arrays["part_trans"][t])
-        s["part_scale"] = by_slot(arrays["part_scale"][t])
-        s["part_extents"] = by_slot(e.box_extents.astype(np.float32))
-        s["box_center"] = by_slot(e.box_center.astype(np.float32))
-        s["nocs_center"] = by_slot(e.nocs_center.astype(np.float32))
-        s["boxes"] = by_slot(arrays["boxes"][t])
-        s["slot_valid"] = by_slot(arrays["part_valid"].astype(bool))
-        set_pose_targets(s)
-        s.update(_joint_keys(e, by_slot, arrays["part_rot"][t], arrays["part_trans"][t], arrays["qpos"][t],
-                             e.extrinsics[view]))
-        s["crop"] = arrays["crop"][t].astype(np.int64)
-        s["qpos"] = pad(arrays["qpos"][t], J, Jn)
-        s["joint_valid"] = pad(np.ones(Jn, bool), J, Jn)
-        s["hand_pose"] = arrays["hand_pose"][t]
-        s["hand_shape"] = e.hand_shape
-        s["hand_trans"] = arrays["hand_trans"][t]
-        s["hand_joints"] = arrays["hand_keypoints"][t]
-        s["intrinsics"] = e.intrinsics[view].astype(np.float32)
-        s["extrinsics"] = e.extrinsics[view].astype(np.float32)
-        s["up"] = e.extrinsics[view][:3, 2].astype(np.float32)  # world +z in the camera frame
+        for key, dtype, shape, at, nbytes in self._layout:
+            x = _crop(row[at:at + nbytes].view(dtype).reshape(shape), key, self.max_parts[e.category],
+                      self.max_joints[e.category])
+            s[key] = x[()] if x.ndim == 0 else np.array(x)
         # For transforms that pose the hand (RotateUp needs its rest wrist); "_" keys never reach the tensors.
         s["_hand_model"] = self.index.hand_model
         return s
@@ -236,29 +220,95 @@ class _StoreDataset(torch.utils.data.Dataset):
 
     def dataloader(self, **kw: Any) -> torch.utils.data.DataLoader:
         """A DataLoader with this dataset's `collate` and a safe start method: fork while this process has not
-        run icechunk, else forkserver (a forked worker of an icechunk-using process hangs in icechunk)."""
-        kw.setdefault("collate_fn", collate)
-        if kw.get("num_workers", 0) > 0 and "multiprocessing_context" not in kw:
+        run icechunk, else forkserver (a forked worker of an icechunk-using process hangs in icechunk).
+
+        With workers, each batch crosses to this process as one packed buffer (`PackedBatch`) and is viewed
+        back into its tensors: torch sends every tensor through its own shared-memory segment, which cost
+        ~0.5 ms a tensor here, ~27 ms for a batch of ~45 keys (docs/benchmarks.md, "Loaders")."""
+        workers = kw.get("num_workers", 0)
+        if workers > 0 and "multiprocessing_context" not in kw:
             kw["multiprocessing_context"] = "forkserver" if icechunk_runtime_live() else "fork"
-        return torch.utils.data.DataLoader(self, **kw)
+        if "collate_fn" in kw:
+            return torch.utils.data.DataLoader(self, **kw)
+        kw["collate_fn"] = collate_packed if workers > 0 else collate
+        return _UnpackingLoader(self, **kw)
 
 
-def _joint_keys(e, by_slot: Callable, link_rot: np.ndarray, link_trans: np.ndarray, qpos: np.ndarray,
-                extrinsics: np.ndarray) -> dict[str, np.ndarray]:
-    """Per slot, the joint that moves the part, in the camera frame of this frame: its axis turns with the
-    parent part (`part_rot` of the parent link, or the camera extrinsics for the object root)."""
+# Sample keys that no frame of an (episode, view) changes: stored once per set, without the frame axis.
+CONSTANT_KEYS = frozenset({"part_extents", "box_center", "nocs_center", "slot_valid", "joint_type", "joint_limits",
+                           "joint_valid", "hand_shape", "intrinsics", "extrinsics", "up"})
+
+
+def _set_keys(e, view: str, arrays: dict[str, np.ndarray], max_parts: dict[str, int], max_joints: dict[str, int],
+              with_points: bool) -> dict[str, np.ndarray]:
+    """The sample keys (docs/loaders.md) of every frame of one label set of episode `e` (an index entry), from
+    the set's stored `arrays` ([T, ...], per link L): per-frame keys [T, ...] in slot order, the CONSTANT_KEYS
+    without T. Per-part keys are padded to the category's P slots, per-joint keys to its J joints."""
+    P, J, Jn = max_parts[e.category], max_joints[e.category], e.n_joints
+    T = len(arrays["part_rot"])
+    # Link l fills slot e.link_slots[l]; empty slots stay zero with slot_valid False.
+    slot, link = e.link_slots[e.link_slots >= 0], np.flatnonzero(e.link_slots >= 0)
+
+    def by_slot(x: np.ndarray, axis: int = 1) -> np.ndarray:  # [T, L, ...] -> [T, P, ...] (axis 0: [L] -> [P])
+        out = np.zeros((*x.shape[:axis], P, *x.shape[axis + 1:]), dtype=x.dtype)
+        out[(slice(None),) * axis + (slot,)] = x[(slice(None),) * axis + (link,)]
+        return out
+
+    s: dict[str, np.ndarray] = {}
+    if with_points:
+        s["points"] = arrays["points"]
+        s["seg"] = arrays["seg"].astype(np.int64)
+        s["nocs"] = arrays["nocs"]
+        s["contact"] = arrays["contact"]
+        s["contact_dist"] = arrays["contact_dist"].astype(np.float32)
+        s["pixel"] = arrays["pixel"].astype(np.int64)
+        s["n_valid"] = arrays["valid"].astype(np.int64)
+        s["seg_slot"] = seg_to_slot(s["seg"], e.link_slots)
+        inside = np.arange(s["seg_slot"].shape[1]) < s["n_valid"][:, None]  # padding points never count
+        s["slot_visible"] = (np.stack([((s["seg_slot"] == p + SEG_FIRST_PART) & inside).any(1) for p in range(P)],
+                                      axis=1) if P else np.zeros((T, 0), bool))
+    link_rot, link_trans, qpos = arrays["part_rot"], arrays["part_trans"], arrays["qpos"]
+    s["part_rot"] = by_slot(link_rot)
+    s["part_trans"] = by_slot(link_trans)
+    s["part_scale"] = by_slot(arrays["part_scale"])
+    s["part_extents"] = by_slot(e.box_extents.astype(np.float32), 0)
+    s["box_center"] = by_slot(e.box_center.astype(np.float32), 0)
+    s["nocs_center"] = by_slot(e.nocs_center.astype(np.float32), 0)
+    s["boxes"] = by_slot(arrays["boxes"])
+    s["slot_valid"] = by_slot(arrays["part_valid"].astype(bool), 0)
+    set_pose_targets(s)
+    s["joint_type"] = by_slot(e.joints.kind, 0)
+    s.update(_joint_keys(e, by_slot, link_rot, link_trans, qpos, e.extrinsics[view]))
+    s["joint_limits"] = by_slot(e.joints.limits.astype(np.float32), 0)
+    s["crop"] = arrays["crop"].astype(np.int64)
+    s["qpos"] = np.zeros((T, J), dtype=qpos.dtype)
+    s["qpos"][:, :Jn] = qpos
+    s["joint_valid"] = np.arange(J) < Jn
+    s["hand_pose"] = arrays["hand_pose"]
+    s["hand_shape"] = np.array(e.hand_shape)
+    s["hand_trans"] = arrays["hand_trans"]
+    s["hand_joints"] = arrays["hand_keypoints"]
+    s["intrinsics"] = e.intrinsics[view].astype(np.float32)
+    s["extrinsics"] = e.extrinsics[view].astype(np.float32)
+    s["up"] = e.extrinsics[view][:3, 2].astype(np.float32)  # world +z in the camera frame
+    return s
+
+
+def _joint_keys(e, by_slot: Callable, link_rot: np.ndarray, link_trans: np.ndarray,
+                qpos: np.ndarray, extrinsics: np.ndarray) -> dict[str, np.ndarray]:
+    """Per frame [F] and slot, the joint that moves the part, in the camera frame of that frame: its axis turns
+    with the parent part (`part_rot` [F, L, 3, 3] of the parent link, or the camera extrinsics for the object
+    root)."""
     j = e.joints
-    R_parent = np.where((j.parent >= 0)[:, None, None], link_rot[np.maximum(j.parent, 0)].astype(np.float64),
-                        extrinsics[:3, :3])
-    t_parent = np.where((j.parent >= 0)[:, None], link_trans[np.maximum(j.parent, 0)].astype(np.float64),
-                        extrinsics[:3, 3])
+    parent = np.maximum(j.parent, 0)
+    R_parent = np.where((j.parent >= 0)[:, None, None], link_rot[:, parent].astype(np.float64), extrinsics[:3, :3])
+    t_parent = np.where((j.parent >= 0)[:, None], link_trans[:, parent].astype(np.float64), extrinsics[:3, 3])
     moving = j.kind != JOINT_NONE
     axis = np.where(moving[:, None], (R_parent @ j.axis[..., None])[..., 0], 0.0)
     pivot = np.where(moving[:, None], (R_parent @ j.origin[..., None])[..., 0] + t_parent, 0.0)
-    q = np.where(j.qpos_index >= 0, qpos[np.maximum(j.qpos_index, 0)].astype(np.float64) - j.rest, 0.0)
-    return {"joint_type": by_slot(j.kind), "joint_axis": by_slot(axis.astype(np.float32)),
-            "joint_pivot": by_slot(pivot.astype(np.float32)), "joint_state": by_slot(q.astype(np.float32)),
-            "joint_limits": by_slot(j.limits.astype(np.float32))}
+    q = np.where(j.qpos_index >= 0, qpos[:, np.maximum(j.qpos_index, 0)].astype(np.float64) - j.rest, 0.0)
+    return {"joint_axis": by_slot(axis.astype(np.float32)), "joint_pivot": by_slot(pivot.astype(np.float32)),
+            "joint_state": by_slot(q.astype(np.float32))}
 
 
 def _to_tensors(s: dict[str, Any]) -> dict[str, Any]:
@@ -294,7 +344,7 @@ class PointCloudDataset(_StoreDataset):
     def sample_numpy(self, idx: int) -> dict[str, Any]:
         """The sample as numpy arrays, before the transform."""
         k, v, t = (int(x) for x in self.samples[idx])
-        s = self._frame(k, str(v), t, with_points=True)
+        s = self._frame(k, str(v), t)
         s.update(self._identity(k, str(v), t, idx))
         return s
 
@@ -303,6 +353,123 @@ class PointCloudDataset(_StoreDataset):
         if self.transform is not None:
             s = self.transform(s, self._rng(idx))
         return _to_tensors(s)
+
+    def __getitems__(self, indices: Sequence[int]) -> SampleBatch | list[dict[str, Any]]:
+        """A batch at once (the DataLoader calls this with a batch's indices): one row gather per (episode,
+        view) from its set's row matrix (`_set_rows`) into the batch's rows; equal to `collate` of
+        `[self[i] for i in indices]`. With a transform, sample by sample."""
+        if self.transform is not None:
+            return [self[int(i)] for i in indices]
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        sample_rows = self.samples[idx]
+        groups: dict[tuple[int, int], list[int]] = {}
+        for pos, (k, v) in enumerate(sample_rows[:, :2].tolist()):
+            groups.setdefault((k, v), []).append(pos)
+        sets = {kv: self._set_rows(kv[0], str(kv[1])) for kv in groups}  # builds self._layout on first use
+        width = sets[next(iter(sets))].shape[1]
+        if torch.utils.data.get_worker_info() is not None:  # born in shared memory: sending it copies nothing
+            rows = torch.empty(0, dtype=torch.uint8)
+            rows = rows.new(rows._typed_storage()._new_shared(max(1, len(idx) * width)))[:len(idx) * width]
+            rows = rows.view(len(idx), width)
+        else:
+            rows = torch.empty((len(idx), width), dtype=torch.uint8)
+        dest = rows.numpy()
+        for (k, v), pos in groups.items():
+            dest[pos] = sets[(k, v)][sample_rows[pos, 2]]
+        episodes = [self.index.episodes[k] for k in sample_rows[:, 0].tolist()]
+        # numpy, not tensors: a worker sends each tensor through its own shared-memory segment (~0.5 ms each)
+        extra: dict[str, Any] = {
+            "category": np.array([self.categories.index(e.category) for e in episodes], dtype=np.int64),
+            "category_name": [e.category for e in episodes], "instance_id": [e.asset_id for e in episodes],
+            "episode_id": [e.episode_id for e in episodes], "frame": sample_rows[:, 2].copy(),
+            "view": sample_rows[:, 1].copy(), "index": idx.copy()}
+        P = max(self.max_parts[e.category] for e in episodes)
+        J = max(self.max_joints[e.category] for e in episodes)
+        return SampleBatch(rows, self._layout, P, J, extra)
+
+
+def _row_layout(framed: dict[str, np.ndarray], P: int, J: int) -> list[tuple[str, np.dtype, tuple[int, ...], int, int]]:
+    """(key, dtype, per-frame shape, byte offset, bytes) of each key of `_set_keys` in a frame's row, per-part
+    keys padded to P slots and per-joint keys to J joints (the dataset's largest); offsets 8-byte aligned."""
+    layout, offset = [], 0
+    for key, v in framed.items():
+        shape = list(v.shape if key in CONSTANT_KEYS else v.shape[1:])
+        if key in PER_PART or key in PER_JOINT:
+            shape[len(shape) - 1 - PER_PART.get(key, 0)] = P if key in PER_PART else J
+        nbytes = int(np.prod(shape, dtype=np.int64)) * v.dtype.itemsize
+        layout.append((key, v.dtype, tuple(shape), offset, nbytes))
+        offset += -(-nbytes // 8) * 8
+    return layout
+
+
+def _pack_rows(framed: dict[str, np.ndarray], layout: list) -> np.ndarray:
+    """The keys of one set's frames written into a zeroed uint8 matrix [T, row bytes] by `layout` (padding
+    stays zero, as `collate` pads)."""
+    T = len(framed["part_rot"])
+    width = layout[-1][3] + -(-layout[-1][4] // 8) * 8
+    rows = np.zeros((T, width), dtype=np.uint8)
+    for key, dtype, shape, at, nbytes in layout:
+        v = framed[key]
+        have = v.shape if key in CONSTANT_KEYS else v.shape[1:]
+        dest = rows[:, at:at + nbytes].view(dtype).reshape(T, *shape)
+        dest[(slice(None), *(slice(0, m) for m in have))] = v
+    return rows
+
+
+def _crop(x, key: str, P: int, J: int):
+    """A per-part key to P slots, a per-joint key to J joints (numpy or torch, leading batch axes allowed)."""
+    if key in PER_PART:
+        axis = x.ndim - 1 - PER_PART[key]
+        return x[(slice(None),) * axis + (slice(0, P),)]
+    if key in PER_JOINT:
+        return x[..., :J]
+    return x
+
+
+def _rows_to_batch(rows: torch.Tensor, layout: list, P: int, J: int, extra: dict[str, Any]) -> dict[str, Any]:
+    """A collated batch from its rows [B, row bytes]: each key viewed out of the rows, cropped to the batch's
+    largest P and J, and copied contiguous; then the identity keys."""
+    B = rows.shape[0]
+    flat = rows.numpy()
+    out: dict[str, Any] = {}
+    for key, dtype, shape, at, nbytes in layout:
+        # numpy copies single-threaded: torch's copy of these strided views runs OpenMP threads, which spin
+        # against the workers on a small machine (main-process CPU 1.9 s instead of 0.3 s a pass here)
+        x = flat[:, at:at + nbytes].view(dtype).reshape(B, *shape)
+        out[key] = torch.from_numpy(np.ascontiguousarray(_crop(x, key, P, J)))
+    for key in ("category", "category_name", "instance_id", "episode_id", "frame", "view", "index"):
+        out[key] = torch.from_numpy(extra[key]) if isinstance(extra[key], np.ndarray) else extra[key]
+    return out
+
+
+class SampleBatch(Sequence):
+    """What `PointCloudDataset.__getitems__` returns: a batch as its rows (`_rows_to_batch` makes the dict that
+    `collate` returns, `.collated`), which still reads as the list of samples a custom `collate_fn` expects."""
+
+    def __init__(self, rows: torch.Tensor, layout: list, P: int, J: int, extra: dict[str, Any]):
+        self.rows, self.layout, self.P, self.J, self.extra = rows, layout, P, J, extra
+        self._collated: dict[str, Any] | None = None
+
+    @property
+    def collated(self) -> dict[str, Any]:
+        """The collated batch (built on first access)."""
+        if self._collated is None:
+            self._collated = _rows_to_batch(self.rows, self.layout, self.P, self.J, self.extra)
+        return self._collated
+
+    def __len__(self) -> int:
+        return self.rows.shape[0]
+
+    def pin_memory(self) -> dict[str, Any]:
+        """For DataLoader(pin_memory=True): the collated batch, pinned."""
+        from torch.utils.data._utils.pin_memory import pin_memory
+
+        return pin_memory(self.collated)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:  # type: ignore[override]
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        return {k: v[i] for k, v in self.collated.items()}
 
 
 class FrameDataset(_StoreDataset):
@@ -314,7 +481,7 @@ class FrameDataset(_StoreDataset):
                  depth: str = "stereo", points: int = 1024, **kw: Any):
         super().__init__(path, split, version, categories, depth, points, **kw)
         self.keys = tuple(keys)
-        self._set_arrays = GT_ARRAYS
+        self._set_arrays, self._with_points = GT_ARRAYS, False
         bad = [k for k in self.keys if k not in IMAGE_KEYS]
         if bad:
             raise ContactArtError(f"unknown image key {bad[0]!r}; known: {', '.join(IMAGE_KEYS)}")
@@ -342,7 +509,7 @@ class FrameDataset(_StoreDataset):
 
     def __getitem__(self, idx: int) -> dict[str, Any]:
         k, v, t = (int(x) for x in self.samples[idx])
-        s = self._frame(k, str(v), t, with_points=False)
+        s = self._frame(k, str(v), t)
         s.update(self._images(k, str(v), t))
         s.update(self._identity(k, str(v), t, idx))
         return _to_tensors(s)
@@ -364,7 +531,7 @@ class SequenceDataset(PointCloudDataset):
         k, v, t = (int(x) for x in self.samples[idx])
         n = self.index.episodes[k].n_frames
         frames = np.clip(t + self.window, 0, n - 1)
-        steps = [self._frame(k, str(v), int(f), with_points=True) for f in frames]
+        steps = [self._frame(k, str(v), int(f)) for f in frames]
         if self.transform is not None:
             # One augmentation for the whole window: every step gets a generator in the same state, and turns
             # about the anchor frame's centroid, so the window moves as one rigid scene.
@@ -386,9 +553,12 @@ class SequenceDataset(PointCloudDataset):
         return _to_tensors(s)
 
 
-def collate(batch: list[dict[str, Any]]) -> dict[str, Any]:
+def collate(batch: list[dict[str, Any]] | SampleBatch) -> dict[str, Any]:
     """Stack samples of mixed categories: per-part keys padded to the batch's largest P (part_valid False),
-    per-joint keys to its largest J (joint_valid False); strings become lists."""
+    per-joint keys to its largest J (joint_valid False); strings become lists. A `SampleBatch` is already
+    collated."""
+    if isinstance(batch, SampleBatch):
+        return batch.collated
     out: dict[str, Any] = {}
     for key in batch[0]:
         vals = [b[key] for b in batch]
@@ -408,3 +578,67 @@ def collate(batch: list[dict[str, Any]]) -> dict[str, Any]:
             vals = padded
         out[key] = torch.stack(vals)
     return out
+
+
+class PackedBatch:
+    """A collated batch as one uint8 buffer plus its layout, so that a worker sends one tensor per batch."""
+
+    def __init__(self, buffer: torch.Tensor, layout: list[tuple[str, torch.dtype, tuple[int, ...], int]],
+                 other: dict[str, Any], order: list[str]):
+        self.buffer, self.layout, self.other, self.order = buffer, layout, other, order
+
+    @classmethod
+    def pack(cls, batch: dict[str, Any]) -> PackedBatch:
+        """Copy the batch's tensors into one buffer, each at an 8-byte aligned offset."""
+        tensors = {k: v.contiguous() for k, v in batch.items() if isinstance(v, torch.Tensor)}
+        layout, offset = [], 0
+        for k, v in tensors.items():
+            layout.append((k, v.dtype, tuple(v.shape), offset))
+            offset += -(-v.numel() * v.element_size() // 8) * 8
+        buffer = torch.empty(offset, dtype=torch.uint8)
+        for (_, _, _, at), v in zip(layout, tensors.values(), strict=True):
+            n = v.numel() * v.element_size()
+            if n:
+                buffer[at:at + n] = v.reshape(-1).view(torch.uint8)
+        return cls(buffer, layout, {k: v for k, v in batch.items() if k not in tensors}, list(batch))
+
+    def unpack(self) -> dict[str, Any]:
+        """The batch again, each tensor its own copy (views of one buffer as different dtypes could not be
+        saved with torch.save); copied by numpy, single-threaded (see `_rows_to_batch`)."""
+        out = dict(self.other)
+        flat = self.buffer.numpy()
+        for k, dtype, shape, at in self.layout:
+            np_dtype = torch.empty((), dtype=dtype).numpy().dtype
+            n = int(np.prod(shape, dtype=np.int64)) * np_dtype.itemsize
+            out[k] = torch.from_numpy(flat[at:at + n].view(np_dtype).reshape(shape).copy())
+        return {k: out[k] for k in self.order}
+
+    def pin_memory(self) -> dict[str, Any]:
+        """For DataLoader(pin_memory=True): the batch, pinned."""
+        from torch.utils.data._utils.pin_memory import pin_memory
+
+        return pin_memory(self.unpack())
+
+
+def collate_packed(batch: list[dict[str, Any]] | SampleBatch) -> dict[str, Any] | PackedBatch | SampleBatch:
+    """`collate`, but in a DataLoader worker the batch leaves as one buffer: a `SampleBatch` as its rows (the
+    receiving process views its keys out), a list of samples packed by `PackedBatch`."""
+    if torch.utils.data.get_worker_info() is None:
+        return collate(batch)
+    if isinstance(batch, SampleBatch):
+        batch._collated = None
+        return batch
+    return PackedBatch.pack(collate(batch))
+
+
+class _UnpackingLoader(torch.utils.data.DataLoader):
+    """A DataLoader whose iterator unpacks `PackedBatch`es from its workers."""
+
+    def __iter__(self):
+        for batch in super().__iter__():
+            if isinstance(batch, PackedBatch):
+                yield batch.unpack()
+            elif isinstance(batch, SampleBatch):
+                yield batch.collated
+            else:
+                yield batch

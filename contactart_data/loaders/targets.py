@@ -25,7 +25,7 @@ def set_pose_targets(s: dict[str, Any]) -> dict[str, Any]:
                                                 s["nocs_center"].astype(np.float64))
     s["part_rot6d"] = rot6d(s["part_rot"])
     s["part_nocs_scale"] = scale.astype(np.float32)
-    s["part_nocs_trans"] = np.where(valid[:, None], trans, 0.0).astype(np.float32)
-    s["nocs_box"] = np.where(valid[:, None, None], box, 0.0).astype(np.float32)
-    s["part_center"] = np.where(valid[:, None], center, 0.0).astype(np.float32)
+    s["part_nocs_trans"] = np.where(valid[..., None], trans, 0.0).astype(np.float32)
+    s["nocs_box"] = np.where(valid[..., None, None], box, 0.0).astype(np.float32)
+    s["part_center"] = np.where(valid[..., None], center, 0.0).astype(np.float32)
     return s

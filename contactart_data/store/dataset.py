@@ -220,6 +220,15 @@ class EpisodeReader:
     def __getitem__(self, name: str) -> np.ndarray:
         return self.array(name)[...]
 
+    def read_arrays(self, names: list[str] | tuple[str, ...]) -> dict[str, np.ndarray]:
+        """Several whole arrays at once: {name: values}, equal to `self[name]` for each.
+
+        Arrays stored as one Blosc chunk (every point-cloud label set, docs/format.md) are read in two requests
+        for all of them (metadata documents, then chunks) and decoded with numcodecs; any other layout goes
+        through zarr. A label set of 17 arrays reads in ~5 ms instead of ~50 ms one array at a time
+        (benchmarks/loader_bench.py)."""
+        return _read_whole(self._group, self.episode_id, tuple(names))
+
     def has_array(self, name: str) -> bool:
         """Whether the episode has an array at `name`."""
         try:
@@ -263,6 +272,67 @@ class EpisodeReader:
     def label_arrays(self, labelset: str) -> list[str]:
         """Names of the arrays of one label set, sorted."""
         return sorted(self._subgroup("labels", labelset).array_keys())
+
+
+def _single_chunk(meta: dict[str, Any]) -> tuple[np.dtype, tuple[int, ...], tuple[int, ...], str] | None:
+    """(dtype, shape, chunk shape, chunk key) of an array stored as one little-endian Blosc chunk with the
+    default chunk-key encoding, else None (read it through zarr)."""
+    try:
+        shape = tuple(int(x) for x in meta["shape"])
+        grid = meta["chunk_grid"]
+        chunks = tuple(int(x) for x in grid["configuration"]["chunk_shape"])
+        codecs = meta["codecs"]
+        keys = meta.get("chunk_key_encoding", {"name": "default"})
+        dtype = np.dtype(meta["data_type"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    if (meta.get("zarr_format") != 3 or meta.get("node_type") != "array" or grid.get("name") != "regular"
+            or not shape or len(chunks) != len(shape) or any(s == 0 or s > c for s, c in zip(shape, chunks, strict=True))
+            or len(codecs) != 2 or codecs[0].get("name") != "bytes"
+            or codecs[0].get("configuration", {}).get("endian", "little") != "little"
+            or codecs[1].get("name") != "blosc" or keys.get("name") != "default"
+            or keys.get("configuration", {}).get("separator", "/") != "/" or dtype.kind not in "biuf"
+            or meta.get("storage_transformers")):
+        return None
+    return dtype, shape, chunks, "c/" + "/".join("0" * len(shape))
+
+
+def _read_whole(group: zarr.Group, episode_id: str, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """EpisodeReader.read_arrays: metadata of all arrays in one request, single-chunk arrays' chunks in a
+    second, Blosc-decoded here; the rest (and missing chunks: fill values) through zarr."""
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.sync import sync
+
+    store, base = group.store_path.store, group.store_path.path
+    proto = default_buffer_prototype()
+    paths = [f"{base}/{n}" for n in names]
+    try:
+        docs = sync(store.get_partial_values(proto, [(f"{p}/zarr.json", None) for p in paths]))
+    except TypeError:  # icechunk fails on an absent key instead of returning None: find which, one by one
+        reader = EpisodeReader(group, episode_id)
+        return {n: reader[n] for n in names}
+    out: dict[str, np.ndarray] = {}
+    fast: list[tuple[str, str, tuple]] = []
+    for name, path, doc in zip(names, paths, docs, strict=True):
+        if doc is None:
+            raise MissingArrayError(f"episode {episode_id} has no array {name}")
+        layout = _single_chunk(json.loads(doc.to_bytes()))
+        if layout is None:
+            out[name] = EpisodeReader(group, episode_id)[name]
+        else:
+            fast.append((name, f"{path}/{layout[3]}", layout))
+    blobs = sync(store.get_partial_values(proto, [(key, None) for _, key, _ in fast])) if fast else []
+    for (name, _, (dtype, shape, chunks, _)), blob in zip(fast, blobs, strict=True):
+        if blob is None:  # never written: zarr knows the fill value
+            out[name] = EpisodeReader(group, episode_id)[name]
+            continue
+        try:
+            values = np.empty(chunks, dtype)
+            numcodecs.blosc.decompress(blob.to_bytes(), values)  # a size mismatch raises: corrupt bytes
+        except (RuntimeError, ValueError, TypeError) as exc:
+            raise StoreError(f"episode {episode_id}: array {name} has a corrupt chunk ({_first_line(exc)})") from exc
+        out[name] = values[tuple(slice(0, n) for n in shape)]
+    return {n: out[n] for n in names}
 
 
 class Dataset:
