@@ -54,21 +54,35 @@ def test_flat_part_at_known_offset(hand, offset, expected):
     assert (dist < THRESHOLD).any() == expected
 
 
+# Every procedural instance the suite's fixtures record (tests/test_loaders*.py, test_model_train.py, ...), and
+# a few more of the categories that the fixtures only use instance 0 of.
+INSTANCES = {"laptop": [0, 1, 2, 3], "drawer": [0, 1, 5], "safe": [0, 1, 2], "microwave": [0, 1, 2],
+             "trashcan": [0, 1, 2]}
+
+
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     path = tmp_path_factory.mktemp("label") / "ds"
-    for category in ("laptop", "drawer", "safe", "microwave", "trashcan"):
-        record_dataset(path, category, RecordOptions(episodes_per_instance=1), instances=[0], progress=False)
+    for category, instances in INSTANCES.items():
+        record_dataset(path, category, RecordOptions(episodes_per_instance=1), instances=instances, progress=False)
     return path
 
 
 def test_labels_agree_with_physics(recorded):
+    """On every episode that passed QA: >= 95% of PhysX contact points have a labelled contact sample within
+    1 cm, the record-time gate computed exactly what the label stage stores, and the precision side is there."""
     summary = label_contacts(recorded, LabelOptions(threshold=THRESHOLD), progress=False)
     print("agreement by category:", summary.agreement)
-    assert set(summary.agreement) == {"laptop", "drawer", "safe", "microwave", "trashcan"}
-    for category, share in summary.agreement.items():
-        assert share >= 0.9, (category, share)
+    assert set(summary.agreement) == set(INSTANCES)
     ds = Dataset.open(recorded)
+    assert len({ds.episode(e).attrs["asset_id"] for e in ds.episode_ids()}) >= 14  # few instances failed QA 3x
+    for eid in ds.episode_ids():
+        ep = ds.episode(eid)
+        assert ep.attrs["qa"]["passed"], eid
+        agreement = ep.label_attrs(summary.labelset)["agreement"]
+        assert agreement["physics_matched"] >= 0.95, (eid, agreement)
+        assert ep.attrs["qa"]["physics_agreement"] == pytest.approx(agreement["physics_matched"], abs=1e-4), eid
+        assert 0.0 <= agreement["labelled_without_physics"] <= 1.0 and agreement["labelled_samples"] > 0, agreement
     for eid in ds.episode_ids():
         ep = ds.episode(eid)
         labels = f"labels/{summary.labelset}"
@@ -117,3 +131,31 @@ def test_bad_label_input(recorded, tmp_path):
     Dataset.create(empty)
     with pytest.raises(ContactArtError, match="has no episodes: run `contactart record"):
         label_contacts(empty)
+
+
+def test_planted_physics_label_mismatch_is_caught(tmp_path):
+    """Object colliders inflated by 2 cm: the hand stops on surfaces nobody sees, the episode fails QA with
+    physics_label_mismatch (and is stored flagged with keep_failed); the same asset uninflated passes."""
+    from contactart_data.assets import generate_instance, read_urdf
+    from contactart_data.assets.urdf import urdf_text
+
+    clean, inflated = tmp_path / "clean", tmp_path / "inflated"
+    generate_instance("laptop", 0, clean)
+    folder = generate_instance("laptop", 0, inflated)
+    robot = read_urdf(folder / "object.urdf")
+    for link in robot.links:
+        for geom in link.collisions:
+            assert geom.kind == "box"
+            geom.size = geom.size + 0.04
+    (folder / "object.urdf").write_text(urdf_text(robot))
+    opts = RecordOptions(episodes_per_instance=1, keep_failed=True, max_attempts=1)
+    for name, assets in (("good", clean), ("bad", inflated)):
+        record_dataset(tmp_path / name, "laptop", opts, assets_dir=str(assets), progress=False)
+    good = Dataset.open(tmp_path / "good")
+    bad = Dataset.open(tmp_path / "bad")
+    qa_good = good.episode(good.episode_ids()[0]).attrs["qa"]
+    qa_bad = bad.episode(bad.episode_ids()[0]).attrs["qa"]
+    print("gate:", qa_good["physics_agreement"], qa_bad["physics_agreement"])
+    assert "physics_label_mismatch" not in qa_good["reasons"] and qa_good["physics_agreement"] >= 0.95
+    assert "physics_label_mismatch" in qa_bad["reasons"] and qa_bad["physics_agreement"] < 0.9
+    assert not qa_bad["passed"]

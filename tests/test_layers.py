@@ -1,6 +1,6 @@
 """The package's layers: which subpackage may import which, checked over every import in the source.
 
-Stages run in one direction, assets/hand -> record -> render -> label -> loaders -> model, and every stage
+Stages run in one direction, assets/hand -> (contact) -> record -> render -> label -> loaders -> model, and every stage
 reads and writes the store, the hub. A stage may import the base (errors, conventions, sim), the store and
 earlier stages, never a later one. The tools over all stages (view, recipe, the `contactart` CLI and the
 package root that re-exports the loaders) may import anything; nothing but a tool may import a tool.
@@ -37,10 +37,13 @@ ALLOWED: dict[str, frozenset[str]] = {
     # stages, in order
     "assets": _BASE,
     "hand": _BASE,
-    "record": _UNDER_STAGES | {"assets", "hand"},
-    "render": _UNDER_STAGES | {"assets", "hand", "record"},
-    "label": _UNDER_STAGES | {"assets", "hand", "record", "render"},
-    "loaders": _UNDER_STAGES | {"assets", "hand", "record", "render", "label"},
+    # contact geometry over assets and hand (surface samples, hand-mesh distance, physics agreement): shared by
+    # record's QA gate and the label stage, so one implementation decides both
+    "contact": _BASE | {"assets", "hand"},
+    "record": _UNDER_STAGES | {"assets", "hand", "contact"},
+    "render": _UNDER_STAGES | {"assets", "hand", "contact", "record"},
+    "label": _UNDER_STAGES | {"assets", "hand", "contact", "record", "render"},
+    "loaders": _UNDER_STAGES | {"assets", "hand", "contact", "record", "render", "label"},
     # the model package (issue 14): loaders, hand, conventions and errors only; it never opens the store itself
     "model": _BASE | {"hand", "loaders"},
     # tools over all stages

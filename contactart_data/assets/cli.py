@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import click
@@ -10,7 +11,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from contactart_data.assets.meta import list_assets
-from contactart_data.assets.partnet import import_partnet
+from contactart_data.assets.partnet import COLLISIONS, import_partnet
 from contactart_data.assets.procedural import generate_instance
 from contactart_data.conventions.categories import CATEGORIES
 
@@ -77,22 +78,40 @@ def generate(category: str, count: int, seed: int, out_dir: Path) -> None:
     default=None,
     help="Factor from PartNet units to metres [default: per-category size].",
 )
-def import_cmd(paths: tuple[Path, ...], out_dir: Path, category: str | None, scale: float | None) -> None:
+@click.option(
+    "--collision",
+    type=click.Choice(COLLISIONS),
+    default="coacd",
+    show_default=True,
+    help="coacd: collide CoACD's convex pieces of each link (computed once, cached in the asset folder); "
+    "original: PartNet's collision meshes, each collided as its convex hull.",
+)
+def import_cmd(paths: tuple[Path, ...], out_dir: Path, category: str | None, scale: float | None,
+               collision: str) -> None:
     """Import PartNet-Mobility object folders (mobility.urdf, textured_objs/, semantics.txt, meta.json).
 
     Each becomes <category>-pm<id> in the canonical frame (+z up, +x front, metres), with its meshes copied.
+    Each link's collision mesh is decomposed into convex pieces by CoACD (4-100 s a link on 2 cores, once: a
+    re-import reuses the pieces kept in the asset folder); meta.json records the method and how far the
+    collision surface lies from the visual one (`contactart assets list` shows it).
 
     \b
     Examples:
       contactart assets import ../shared/data/partnet_mobility/10211 --out data/assets
       contactart assets import ../shared/data/partnet_mobility/* --out data/assets
       contactart assets import my_objects/12345 --category safe --out data/assets
+      contactart assets import ../shared/data/partnet_mobility/7310 --collision original --out data/assets
     """
     written = []
-    with Progress(transient=True) as progress:
+    with Progress() as progress:
         task = progress.add_task("importing", total=len(paths))
+        links = progress.add_task("decomposing collisions", total=None)
         for path in paths:
-            written.append(import_partnet(path, out_dir, category=category, scale=scale))
+            def on_link(done: int, total: int, name: str, path=path) -> None:
+                progress.update(links, completed=done, total=total, description=f"{path.name}: link {name}")
+
+            written.append(import_partnet(path, out_dir, category=category, scale=scale, collision=collision,
+                                          on_link=on_link))
             progress.advance(task)
     for folder in written:
         click.echo(f"wrote {folder}")
@@ -111,7 +130,8 @@ def list_cmd(root: Path) -> None:
     if not metas:
         click.echo(f"no assets (folders with meta.json) in {root}", err=True)
         return
-    table = Table("category", "id", "source", "parts", "joints", title=f"{len(metas)} assets in {root}")
+    table = Table("category", "id", "source", "parts", "joints", "collision", "p95 / max mm", "volume x",
+                  title=f"{len(metas)} assets in {root}")
     for meta in metas:
         parts = ", ".join(f"{p['link']}:{p['role']}" for p in meta["parts"])
         joints = ", ".join(
@@ -124,8 +144,22 @@ def list_cmd(root: Path) -> None:
             for p in meta["parts"]
             if p["joint"] and p["joint"]["type"] != "fixed"
         )
-        table.add_row(meta["category"], meta["id"], meta["source"]["kind"], parts, joints)
-    Console().print(table)
+        table.add_row(meta["category"], meta["id"], meta["source"]["kind"], parts, joints, *_fidelity_cells(meta))
+    # Not a terminal (a pipe, a file, a test): wide enough for the collision columns instead of rich's 80.
+    Console(width=shutil.get_terminal_size(fallback=(200, 24)).columns).print(table)
+
+
+def _fidelity_cells(meta: dict) -> tuple[str, str, str]:
+    """The collision method, the worst link's collision-to-visual p95 / max distance (mm) and volume ratio."""
+    col = meta.get("collision")
+    if not col:
+        return "-", "-", "-"
+    links = [f for f in col["fidelity"].values() if f["p95"] is not None]
+    p95 = max((f["p95"] for f in links), default=None)
+    worst = max((f["max"] for f in links), default=None)
+    ratios = [f["volume_ratio"] for f in links if f["volume_ratio"] is not None]
+    dist = "-" if p95 is None else f"{1000 * p95:.1f} / {1000 * worst:.1f}"
+    return col["method"], dist, (f"{min(ratios):.2f}-{max(ratios):.2f}" if ratios else "-")
 
 
 commands = [assets]

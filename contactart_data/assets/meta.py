@@ -81,8 +81,10 @@ def describe(
     roles: dict[str, str],
     semantics: dict[str, str] | None = None,
     targets: dict[str, dict] | None = None,
+    collision: dict | None = None,
 ) -> dict:
-    """Metadata of the asset whose URDF model is `robot` and whose mesh files lie under `base_dir`."""
+    """Metadata of the asset whose URDF model is `robot` and whose mesh files lie under `base_dir`;
+    `collision`: its collision method and fidelity (`assets.fidelity`)."""
     semantics = semantics or {}
     targets = targets or {}
     rest = link_poses(robot)
@@ -138,6 +140,8 @@ def describe(
         "rest_qpos": {j.name: float(j.rest) for j in robot.movable_joints()},
         "parts": parts,
     }
+    if collision is not None:
+        meta["collision"] = collision
     validate_meta(meta)
     part_slots(meta)  # every part must take one of its category's slots: fail at import, naming the part
     return meta

@@ -8,14 +8,19 @@ the rest-state box. The rest state is every joint at its lower limit, which is c
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
+import os
 import re
 import shutil
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
+from contactart_data.assets.decompose import CACHE_DIR, COACD_PARAMS, cache_key, coacd_version, decompose
+from contactart_data.assets.fidelity import asset_fidelity, surface_samples
 from contactart_data.assets.mesh import link_mesh, load_mesh_file
 from contactart_data.assets.meta import (
     META_FILE,
@@ -25,7 +30,7 @@ from contactart_data.assets.meta import (
     staged_dir,
     target_dict,
 )
-from contactart_data.assets.urdf import Robot, link_poses, read_urdf, urdf_text
+from contactart_data.assets.urdf import Geom, Robot, link_poses, read_urdf, urdf_text
 from contactart_data.conventions.categories import CATEGORIES, check_category
 from contactart_data.conventions.frames import axis_angle_to_matrix, make_pose
 from contactart_data.errors import AssetError
@@ -237,10 +242,118 @@ def interaction_targets(robot: Robot, folder: Path, roles: dict[str, str]) -> di
     return targets
 
 
+COLLISIONS = ("coacd", "original")
+# A collision element whose convex hull stays within this of its mesh (p95, m) is collided as it is; any other is
+# decomposed. Of the 150 collision files of the three shared PartNet objects, 17 exceed it: open boxes, bowed
+# handles, L-shaped panels (hull p95 2.3-111 mm); the rest are convex to within 2 mm.
+HULL_TOLERANCE = 0.002
+# A folder of decompositions shared by every import on this machine (keyed like the asset folder's own cache),
+# for example the test suite's, so that re-importing the same meshes elsewhere does not run CoACD again.
+SHARED_CACHE_ENV = "CONTACTART_COACD_CACHE"
+
+
+def _element_mesh(geom: Geom, folder: Path) -> trimesh.Trimesh:
+    """One collision element (as placed: scaled, in the link frame) as a mesh."""
+    if geom.kind == "mesh":
+        mesh = load_mesh_file(folder / geom.filename).copy()
+        mesh.apply_transform(np.diag([*geom.size, 1.0]))
+    else:
+        mesh = trimesh.creation.box(extents=geom.size)
+    mesh.apply_transform(geom.origin)
+    mesh.merge_vertices()
+    return mesh
+
+
+def hull_deviation(mesh: trimesh.Trimesh, samples: int = 1000) -> float:
+    """p95 distance (m) from the surface of the mesh's convex hull (what SAPIEN collides) to the mesh."""
+    points, _ = trimesh.sample.sample_surface(mesh.convex_hull, samples, seed=0)
+    _, dist, _ = trimesh.proximity.closest_point(mesh, points)
+    return float(np.percentile(dist, 95))
+
+
+def _decomposed(mesh: trimesh.Trimesh, tmp: Path, previous: Path, what: str) -> tuple[Path, bool]:
+    """The folder (relative to the asset) of CoACD's pieces of `mesh`: from the previous import's folder or
+    the shared cache when either holds its key, else computed (and added to the shared cache). Returns
+    (relative folder, whether CoACD ran)."""
+    key = cache_key(mesh.vertices, mesh.faces, COACD_PARAMS)
+    rel = Path(CACHE_DIR) / key
+    dest = tmp / rel
+    shared = Path(os.environ[SHARED_CACHE_ENV]) / key if os.environ.get(SHARED_CACHE_ENV) else None
+    if (dest / "done").is_file():
+        return rel, False
+    if (previous / rel / "done").is_file():
+        shutil.copytree(previous / rel, dest)
+        return rel, False
+    if shared is not None and (shared / "done").is_file():
+        shutil.copytree(shared, dest)
+        return rel, False
+    pieces = decompose(mesh.vertices, mesh.faces, COACD_PARAMS, what=what)
+    dest.mkdir(parents=True)
+    for j, (v, f) in enumerate(pieces):
+        trimesh.Trimesh(v, f, process=False).export(dest / f"piece_{j:03d}.obj", file_type="obj")
+    (dest / "done").write_text(json.dumps({"pieces": len(pieces), "params": COACD_PARAMS}) + "\n")
+    if shared is not None:
+        tmp_shared = shared.with_name(f".{key}.{os.getpid()}.tmp")
+        shutil.copytree(dest, tmp_shared, dirs_exist_ok=True)
+        with contextlib.suppress(OSError):  # another process got there first: the same pieces
+            os.replace(tmp_shared, shared)
+        shutil.rmtree(tmp_shared, ignore_errors=True)
+    return rel, True
+
+
+def _decompose_links(robot: Robot, tmp: Path, previous: Path, on_link=None) -> tuple[dict, dict, int]:
+    """Per link (that has collisions), the collision elements physics should use, made from its visual meshes:
+    each mesh whose convex hull stays within HULL_TOLERANCE of it (p95) as it is, every other one as CoACD's
+    convex pieces of it (written to tmp/collision/<key>/piece_<i>.obj) unless those lie no closer to it (p95)
+    than its hull. Returns ({link: [Geom]}, {link: summed volume of those convex pieces,
+    the volume-ratio reference}, elements decomposed by CoACD in this call)."""
+    geoms, volumes, computed = {}, {}, 0
+    names = [link.name for link in robot.links if link.collisions and link.visuals]
+    for i, name in enumerate(names):
+        geoms[name], volumes[name] = [], 0.0
+        # The visual meshes, not PartNet's collision files: the labels see the visual surface, and collision
+        # files can depart from it (microwave 7310's body: its eight collision parts lie 12-17 mm (p95) off
+        # its visual shell, each convex to within 2 mm).
+        for k, visual in enumerate(robot.link(name).visuals):
+            geom = Geom(visual.kind, visual.origin, visual.size, visual.filename)
+            mesh = _element_mesh(geom, tmp)
+            hull = hull_deviation(mesh)
+            if hull <= HULL_TOLERANCE:
+                geoms[name].append(geom)
+                volumes[name] += float(mesh.convex_hull.volume)
+                continue
+            rel, ran = _decomposed(mesh, tmp, previous, f"visual {k} of link {name} ({geom.filename})")
+            computed += ran
+            pieces = [load_mesh_file(p).convex_hull for p in sorted((tmp / rel).glob("piece_*.obj"))]
+            _, dist, _ = trimesh.proximity.closest_point(mesh, surface_samples(pieces, 1000))
+            if float(np.percentile(dist, 95)) >= hull:
+                # CoACD's manifold preprocessing offsets its pieces by up to half a voxel (1/100 of the mesh's
+                # size): on a shallow recess the offset pieces lie farther from the mesh than its hull does
+                # (laptop 10211's base plate: hull p95 5.4 mm, pieces 7 mm). Keep the better of the two.
+                geoms[name].append(geom)
+                volumes[name] += float(mesh.convex_hull.volume)
+                continue
+            for piece, hull_mesh in zip(sorted((tmp / rel).glob("piece_*.obj")), pieces, strict=True):
+                geoms[name].append(Geom("mesh", np.eye(4), np.ones(3), str(rel / piece.name)))
+                volumes[name] += float(hull_mesh.volume)
+        if on_link is not None:
+            on_link(i + 1, len(names), name)
+    return geoms, volumes, computed
+
+
 def import_partnet(
-    path: str | Path, out_dir: str | Path, category: str | None = None, scale: float | None = None
+    path: str | Path, out_dir: str | Path, category: str | None = None, scale: float | None = None,
+    collision: str = "coacd", on_link=None,
 ) -> Path:
-    """Import one PartNet-Mobility folder into out_dir/<category>-pm<id>/ and return that folder."""
+    """Import one PartNet-Mobility folder into out_dir/<category>-pm<id>/ and return that folder.
+
+    `collision`: "coacd" collides each link's visual meshes, the ones whose convex hull departs from them by
+    more than HULL_TOLERANCE as CoACD's convex pieces (computed once, kept in the asset folder under
+    collision/<hash of mesh and parameters>/ and reused by a later import); "original" keeps PartNet's
+    collision meshes (each collided as its convex hull). Both store the collision-to-visual
+    fidelity in the metadata. `on_link(done, total, link)` reports decomposition progress."""
+    if collision not in COLLISIONS:
+        raise AssetError(f"unknown collision method {collision!r}; use {' or '.join(COLLISIONS)}")
     folder = Path(path)
     if not folder.is_dir():
         raise AssetError(f"no such PartNet-Mobility folder {folder}")
@@ -270,22 +383,31 @@ def import_partnet(
             for geom in link.visuals + link.collisions:
                 if geom.kind == "mesh":
                     _copy_mesh(folder, geom.filename, tmp, done)
+        source = {
+            "kind": "partnet",
+            "partnet_id": partnet_id,
+            "model_cat": model_cat,
+            "scale": round(scale, 9),
+            "transform": np.round(transform, 9).tolist(),
+        }
+        targets = interaction_targets(placed, tmp, roles)
+        # Metadata (and its slot check) first: a part no slot takes fails in a second, before minutes of CoACD.
+        describe(placed, tmp, asset_id=asset_id, category=category, source=source, roles=roles,
+                 semantics=semantics, targets=targets)
+        convex, volumes, _ = _decompose_links(placed, tmp, Path(out_dir) / asset_id, on_link)
+        fidelity_original = None
+        if collision == "coacd":
+            fidelity_original = asset_fidelity(placed, tmp, volumes)
+            for link in placed.links:
+                if link.name in convex:
+                    link.collisions = convex[link.name]
         (tmp / URDF_FILE).write_text(urdf_text(placed))
-        meta = describe(
-            placed,
-            tmp,
-            asset_id=asset_id,
-            category=category,
-            source={
-                "kind": "partnet",
-                "partnet_id": partnet_id,
-                "model_cat": model_cat,
-                "scale": round(scale, 9),
-                "transform": np.round(transform, 9).tolist(),
-            },
-            roles=roles,
-            semantics=semantics,
-            targets=interaction_targets(placed, tmp, roles),
-        )
+        params = {"coacd": COACD_PARAMS, "coacd_version": coacd_version(), "hull_tolerance": HULL_TOLERANCE}
+        if fidelity_original is not None:  # what PartNet's own collision meshes would have given
+            params["original_fidelity"] = fidelity_original
+        meta = describe(placed, tmp, asset_id=asset_id, category=category, source=source, roles=roles,
+                        semantics=semantics, targets=targets,
+                        collision={"method": collision, "params": params,
+                                   "fidelity": asset_fidelity(placed, tmp, volumes)})
         (tmp / META_FILE).write_text(meta_text(meta))
     return Path(out_dir) / asset_id

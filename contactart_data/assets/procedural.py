@@ -1,4 +1,4 @@
-"""Seeded procedural instances: parameters -> parts -> URDF, OBJ/MTL meshes, box collisions and meta.json."""
+"""Seeded procedural instances: parameters -> parts -> URDF, OBJ/MTL meshes, collisions and meta.json."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from contactart_data.assets.categories import GENERATORS, Spec, joint_origin, recentre
+from contactart_data.assets.fidelity import asset_fidelity
 from contactart_data.assets.mesh import bounds, mtl_text, obj_text
 from contactart_data.assets.meta import (
     META_FILE,
@@ -22,7 +23,8 @@ from contactart_data.conventions.categories import check_category
 from contactart_data.conventions.frames import make_pose
 from contactart_data.errors import AssetError
 
-GENERATOR_VERSION = 1
+# 2: cylinder prims collide as their own mesh, not as their bounding box (version 1).
+GENERATOR_VERSION = 2
 
 
 def instance_id(category: str, seed: int) -> str:
@@ -45,15 +47,27 @@ def build_spec(category: str, params: dict) -> Spec:
     return recentre(build(params))
 
 
+def collision_file(part: str, index: int) -> str:
+    """The collision mesh of a cylinder prim (`index` in its part's prims), relative to the asset folder."""
+    return f"meshes/{part}_collision_{index}.obj"
+
+
 def spec_robot(spec: Spec, name: str) -> Robot:
-    """URDF model of a spec: one OBJ visual per link, one box collision per prim."""
+    """URDF model of a spec: one OBJ visual per link; one collision per prim: a box for a box prim, the prim's
+    own 24-sided mesh for a cylinder (convex, so physics collides exactly the visual surface)."""
     links = []
     for part in spec.parts:
         visuals = [Geom("mesh", np.eye(4), np.ones(3), f"meshes/{part.name}.obj", part.name)]
         collisions = []
-        for prim in part.prims:
-            lo, hi = bounds([prim])
-            collisions.append(Geom("box", make_pose(translation=(lo + hi) / 2), hi - lo))
+        for i, prim in enumerate(part.prims):
+            if prim.kind == "box":
+                lo, hi = bounds([prim])
+                collisions.append(Geom("box", make_pose(translation=(lo + hi) / 2), hi - lo))
+            else:
+                # Version 1 gave cylinders their bounding box: on a 22 mm knob its edges stand 9 mm proud of
+                # the visual surface, and 97% of the PhysX contacts without a contact label within 1 cm on
+                # procedural drawers and safes were on those edges (physics agreement 0.50-0.81 there).
+                collisions.append(Geom("mesh", np.eye(4), np.ones(3), collision_file(part.name, i)))
         links.append(Link(part.name, visuals, collisions))
     joints = [
         Joint(
@@ -83,6 +97,9 @@ def generate_instance(category: str, seed: int, out_dir: str | Path) -> Path:
         (tmp / "meshes" / "materials.mtl").write_text(mtl_text(spec.materials))
         for part in spec.parts:
             (tmp / "meshes" / f"{part.name}.obj").write_text(obj_text(part.prims, "materials.mtl"))
+            for i, prim in enumerate(part.prims):
+                if prim.kind != "box":
+                    prim.mesh().export(tmp / collision_file(part.name, i), file_type="obj")
         (tmp / URDF_FILE).write_text(urdf_text(robot))
         rest = link_poses(robot)
         targets = {}
@@ -105,6 +122,8 @@ def generate_instance(category: str, seed: int, out_dir: str | Path) -> Path:
             },
             roles={part.name: part.role for part in spec.parts},
             targets=targets,
+            collision={"method": "primitives", "params": None, "fidelity": asset_fidelity(
+                robot, tmp, {part.name: float(sum(p.mesh().volume for p in part.prims)) for part in spec.parts})},
         )
         (tmp / META_FILE).write_text(meta_text(meta))
     return final

@@ -15,7 +15,9 @@ the links' poses: the read-back is exact up to float32.
 
 from __future__ import annotations
 
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import sapien
@@ -71,6 +73,103 @@ def _capsule_pose(start: np.ndarray, end: np.ndarray) -> tuple[sapien.Pose, floa
         axis = axis / s
         q = [np.cos(angle / 2), *(np.sin(angle / 2) * axis)]
     return sapien.Pose(p=(0.5 * d).tolist(), q=q), 0.5 * length
+
+
+TIP_OF = {15: 4, 3: 8, 6: 12, 12: 16, 9: 20}  # distal joint -> fingertip keypoint
+
+
+def hand_colliders(model: HandModel, rest_joints: np.ndarray, rest_keypoints: np.ndarray,
+                   rest_verts: np.ndarray) -> dict[str, dict]:
+    """The hand's colliders in the rest pose, in the hand's rest frame, per link (JOINT_NAMES, "wrist" for the
+    palm): {"kind": "hull", "vertices" [V, 3]} (a convex hull's vertices) or {"kind": "capsule", "start" [3],
+    "end" [3] (the segment's ends), "radius"}. SimHand builds exactly these; `collider_fidelity` measures them."""
+    labels = np.argmax(model.weights, axis=1)
+    # Palm collider: the convex hull of the wrist-dominated vertices up to the knuckle line, so that it does
+    # not poke out in front of flexed fingers. (It was their axis-aligned box in the wrist frame: its corners
+    # stood up to 21 mm off the mesh, p95 16 mm, and 13 PhysX contacts of one drawer episode touched the box
+    # 15-16 mm from the hand mesh.)
+    palm = rest_verts[labels == 0]
+    knuckles = rest_joints[[1, 4, 7, 10]].mean(0) - rest_joints[0]
+    k = int(np.argmax(np.abs(knuckles)))
+    beyond = np.sign(knuckles[k]) * (palm[:, k] - rest_joints[0, k]) > abs(knuckles[k])
+    out: dict[str, dict] = {"wrist": {"kind": "hull", "vertices": _hull_vertices(palm[~beyond])}}
+    for j in range(1, NUM_JOINTS):
+        # Capsule along the bone, radius = median distance of this bone's vertices from the bone axis.
+        children = [c for c in range(NUM_JOINTS) if PARENTS[c] == j]
+        start = rest_joints[j]
+        stop = rest_joints[children[0]] if children else rest_keypoints[TIP_OF[j]]
+        axis_dir = (stop - start) / np.linalg.norm(stop - start)
+        rel = rest_verts[labels == j] - start
+        radial = np.linalg.norm(rel - np.outer(rel @ axis_dir, axis_dir), axis=1)
+        radius = float(np.median(radial)) if len(radial) else 0.008
+        # Inner bones span joint to joint; a distal bone's cap ends on the fingertip vertex.
+        end = stop if children else stop - radius * axis_dir
+        out[JOINT_NAMES[j]] = {"kind": "capsule", "start": start, "end": end, "radius": radius}
+    return out
+
+
+def collider_fidelity(model: HandModel | None = None, shape: np.ndarray | None = None,
+                      samples: int = 2000) -> dict[str, dict]:
+    """Per hand link, in the rest pose: the distance (m) from its collider's surface to the hand mesh surface
+    (median, p95, max), as `assets.fidelity` measures an object's collisions against its visual mesh."""
+    import trimesh
+
+    model = model if model is not None else load_hand_model()
+    layer = HandLayer(model, dtype=torch.float64)
+    shape = np.zeros(10) if shape is None else np.asarray(shape, dtype=np.float64).reshape(10)
+    with torch.no_grad():
+        rest = layer(torch.zeros(1, 48, dtype=torch.float64), torch.tensor(shape[None]), return_vertices=True)
+    verts = rest.vertices[0].numpy()
+    mesh = trimesh.Trimesh(verts, np.asarray(model.f), process=False)
+    colliders = hand_colliders(model, rest.joints[0].numpy(), rest.keypoints[0].numpy(), verts)
+    out = {}
+    for name, c in colliders.items():
+        if c["kind"] == "hull":
+            shape_mesh = trimesh.convex.convex_hull(c["vertices"])
+        else:
+            d = c["end"] - c["start"]
+            length = float(np.linalg.norm(d))
+            shape_mesh = trimesh.creation.capsule(height=length, radius=c["radius"], count=[24, 24])
+            # trimesh's capsule is centred on the origin along z, `height` between its sphere centres
+            shape_mesh.apply_transform(_frame_z(d / length, 0.5 * (c["start"] + c["end"])))
+        pts, _ = trimesh.sample.sample_surface(shape_mesh, samples, seed=0)
+        for other, oc in colliders.items():  # the union's surface only: drop what another collider covers
+            if other != name:
+                pts = pts[~_inside_collider(pts, oc)]
+        _, dist, _ = trimesh.proximity.closest_point(mesh, pts)
+        out[name] = {"median": round(float(np.median(dist)), 6), "p95": round(float(np.percentile(dist, 95)), 6),
+                     "max": round(float(dist.max()), 6)}
+    return out
+
+
+def _hull_vertices(points: np.ndarray) -> np.ndarray:
+    """The vertices of the convex hull of points [N, 3]."""
+    from scipy.spatial import ConvexHull
+
+    return points[ConvexHull(points).vertices]
+
+
+def _inside_collider(points: np.ndarray, c: dict, tol: float = 1e-4) -> np.ndarray:
+    """Whether points [N, 3] lie inside collider c (hull or capsule), within tol of its surface counting."""
+    if c["kind"] == "capsule":
+        d = c["end"] - c["start"]
+        t = np.clip((points - c["start"]) @ d / max(float(d @ d), 1e-18), 0.0, 1.0)
+        return np.linalg.norm(points - (c["start"] + t[:, None] * d), axis=1) <= c["radius"] + tol
+    from scipy.spatial import ConvexHull
+
+    eq = ConvexHull(c["vertices"]).equations  # [F, 4]: n . x + b <= 0 inside
+    return (points @ eq[:, :3].T + eq[:, 3] <= tol).all(axis=1)
+
+
+def _frame_z(z: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """A 4x4 pose whose +z axis is the unit vector z, at `origin`."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    m = np.eye(4)
+    m[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    m[:3, 3] = origin
+    return m
 
 
 class SimHand:
@@ -129,22 +228,17 @@ class SimHand:
                 link.set_mass_and_inertia(1e-3, sapien.Pose(), [1e-7, 1e-7, 1e-7])
             parent = link
         links = {0: parent}
-        labels = np.argmax(self.model.weights, axis=1)
-        # Palm collider: the box around the wrist-dominated vertices, in the wrist frame.
-        palm = rest_verts[labels == 0] - self.rest_joints[0]
-        lo, hi = palm.min(0), palm.max(0)
-        # Stop the box at the knuckle line so that it does not poke out in front of flexed fingers.
-        knuckles = self.rest_joints[[1, 4, 7, 10]].mean(0) - self.rest_joints[0]
-        k = int(np.argmax(np.abs(knuckles)))
-        if knuckles[k] < 0:
-            lo[k] = max(lo[k], knuckles[k])
-        else:
-            hi[k] = min(hi[k], knuckles[k])
-        links[0].add_box_collision(
-            sapien.Pose(p=(0.5 * (lo + hi)).tolist()), (0.5 * (hi - lo)).tolist(), material, density
-        )
-        self.collider_sizes: dict[str, tuple[float, float]] = {"wrist": tuple(float(x) for x in hi - lo)}
-        tip_of = {15: 4, 3: 8, 6: 12, 12: 16, 9: 20}  # distal joint -> fingertip keypoint
+        colliders = hand_colliders(self.model, self.rest_joints, self.rest_keypoints, rest_verts)
+        palm = colliders["wrist"]["vertices"] - self.rest_joints[0]  # in the wrist frame (axes = rest frame)
+        hull_dir = tempfile.TemporaryDirectory(prefix="contactart-palm-")  # SAPIEN reads it when it builds
+        hull_file = Path(hull_dir.name) / "palm.obj"
+        from scipy.spatial import ConvexHull
+
+        faces = ConvexHull(palm).simplices + 1
+        hull_file.write_text("".join(f"v {x:.9f} {y:.9f} {z:.9f}\n" for x, y, z in palm)
+                             + "".join(f"f {a} {b} {c}\n" for a, b, c in faces))
+        links[0].add_convex_collision_from_file(str(hull_file), sapien.Pose(), (1.0, 1.0, 1.0), material, density)
+        self.collider_sizes: dict[str, tuple[float, float]] = {"wrist": tuple(float(x) for x in np.ptp(palm, 0))}
         for j in range(1, NUM_JOINTS):
             p = PARENTS[j]
             offset = self.rest_joints[j] - self.rest_joints[p]
@@ -163,16 +257,8 @@ class SimHand:
                     link.set_mass_and_inertia(1e-3, sapien.Pose(), [1e-7, 1e-7, 1e-7])
                 prev = link
             links[j] = prev
-            # Capsule along the bone, radius = median distance of this bone's vertices from the bone axis.
-            children = [c for c in range(NUM_JOINTS) if PARENTS[c] == j]
-            start = self.rest_joints[j]
-            stop = self.rest_joints[children[0]] if children else self.rest_keypoints[tip_of[j]]
-            axis_dir = (stop - start) / np.linalg.norm(stop - start)
-            rel = rest_verts[labels == j] - start
-            radial = np.linalg.norm(rel - np.outer(rel @ axis_dir, axis_dir), axis=1)
-            radius = float(np.median(radial)) if len(radial) else 0.008
-            # Inner bones span joint to joint; a distal bone's cap ends on the fingertip vertex.
-            end = stop if children else stop - radius * axis_dir
+            cap = colliders[JOINT_NAMES[j]]
+            start, end, radius = cap["start"], cap["end"], cap["radius"]
             pose, half = _capsule_pose(start, end)
             links[j].add_capsule_collision(
                 sapien.Pose(p=pose.p, q=pose.q), radius, max(half, 1e-4), material, density
@@ -182,6 +268,7 @@ class SimHand:
             lb.collision_groups = groups
         builder.set_scene(scene)
         self.articulation = builder.build(fix_root_link=True)
+        hull_dir.cleanup()
         self.articulation.set_name(name)
         for link in self.articulation.links:
             # Teleoperated hand: the PD drives hold it; gravity would only add sag.

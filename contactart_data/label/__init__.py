@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from contactart_data.label.contact import physics_agreement, posed_samples, surface_samples
-from contactart_data.label.distance import point_mesh_distance
+from contactart_data.contact import physics_agreement, point_mesh_distance, posed_samples, surface_samples
 from contactart_data.label.stage import LabelOptions, label_contacts
 
 __all__ = [

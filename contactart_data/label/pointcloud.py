@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from contactart_data.contact.distance import point_mesh_distance
 from contactart_data.conventions.camera import backproject
 from contactart_data.conventions.frames import pose_from_pq
 from contactart_data.conventions.nocs import box_corners, part_pose, points_to_nocs
 from contactart_data.conventions.slots import SEG_FIRST_PART, SEG_HAND
-from contactart_data.label.distance import point_mesh_distance
 
 
 def crop_box(seg: np.ndarray, rng: np.random.Generator, margin=(0.05, 0.15), jitter: float = 0.05):

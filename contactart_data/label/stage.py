@@ -12,18 +12,20 @@ from pathlib import Path
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from contactart_data.conventions.labelsets import object_set_name, pointcloud_set_name
-from contactart_data.conventions.seeds import stable_seed
-from contactart_data.errors import ContactArtError
-from contactart_data.label.contact import (
+from contactart_data.contact import (
     EXACT_WITHIN,
     auto_sample_count,
     contact_distances,
     hand_vertices,
+    label_precision,
     physics_agreement,
     posed_samples,
+    surface_sample_seed,
     surface_samples,
 )
+from contactart_data.conventions.labelsets import object_set_name, pointcloud_set_name
+from contactart_data.conventions.seeds import stable_seed
+from contactart_data.errors import ContactArtError
 from contactart_data.store import Dataset
 
 
@@ -90,18 +92,6 @@ class LabelSummary:
     cloud_frames: int = 0
 
 
-def surface_sample_seed(asset_id: str, schema_version: int) -> int:
-    """The seed of an instance's surface samples: it depends on the instance only, so every episode of an
-    instance shares them.
-
-    Schema 1 took the first 8 bytes of the asset id, so every `microwave-NNNN` (and every id sharing its first
-    8 characters) got the same seed: kept for schema-1 stores, so that labelling more episodes of an old store
-    matches its existing label sets. Schema 2 hashes the whole id (docs/format.md)."""
-    if schema_version < 2:
-        return int.from_bytes(asset_id.encode()[:8].ljust(8, b"\0"), "little") % (2**31)
-    return stable_seed("surface_samples", asset_id)
-
-
 def label_episode(
     ds: Dataset, episode_id: str, threshold: float, count: int | str, asset_cache: Path, model
 ) -> tuple:
@@ -120,6 +110,7 @@ def label_episode(
     distance = contact_distances(world, verts, np.asarray(model.f))
     contact = distance < threshold
     agreement = physics_agreement(ep["sim/contact_position"], ep["sim/contact_offsets"], world, contact)
+    agreement.update(label_precision(ep["sim/contact_position"], ep["sim/contact_offsets"], world, contact))
     attrs = {
         "kind": "object_contact",
         "threshold": float(threshold),

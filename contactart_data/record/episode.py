@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from contactart_data.contact import episode_agreement
+from contactart_data.conventions.seeds import stable_seed
 from contactart_data.hand.model import HandModel, hand_model_identity
 from contactart_data.record import qa
 from contactart_data.record.scene import GRASP_GAINS, PRESS_GAINS, FrameState, RecordScene
@@ -60,8 +62,11 @@ def record_episode(
     qa_config: qa.QAConfig | None = None,
     scripted_params: ScriptedParams | None = None,
     operator_attrs: dict | None = None,
+    sample_seed: int | None = None,
 ) -> RecordedEpisode:
-    """Simulate one episode and return what was recorded, with its QA verdict."""
+    """Simulate one episode and return what was recorded, with its QA verdict; `sample_seed`: the seed of the
+    instance's surface samples in the store the episode goes to (contact.surface_sample_seed; default: a
+    store of the current schema), which the physics/label agreement gate uses."""
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
     shape = np.zeros(10)
@@ -134,6 +139,17 @@ def record_episode(
         target_links, qa_config,
         part_boxes=[(p["box"]["center"], p["box"]["extents"]) for p in meta["parts"]],
     )
+    agreement = None
+    if qa_config.physics_agreement > 0 and len(arrays["sim/contact_position"]):
+        # The label stage's own definition (contact.episode_agreement): PhysX contacts with a labelled contact
+        # sample within qa_config.agreement_radius, labels at qa_config.label_threshold from the hand mesh.
+        agreement = episode_agreement(
+            asset_dir, meta, scene.link_names, arrays["sim/link_pose"], arrays["sim/contact_position"],
+            arrays["sim/contact_offsets"], hand_model, arrays["sim/hand_pose"], arrays["sim/hand_shape"],
+            arrays["sim/hand_trans"], qa_config.label_threshold, radius=qa_config.agreement_radius,
+            seed=stable_seed("surface_samples", meta["id"]) if sample_seed is None else sample_seed)
+        if agreement < qa_config.physics_agreement:
+            reasons.append(qa.PHYSICS_LABEL_MISMATCH)
     import sapien
 
     attrs = {
@@ -146,7 +162,8 @@ def record_episode(
         "operator": op_attrs,
         "target_part": target_link,
         "target_joint": scene.joint_names[joint_index],
-        "qa": {"passed": not reasons, "reasons": reasons, "config": qa_config.as_dict()},
+        "qa": {"passed": not reasons, "reasons": reasons, "config": qa_config.as_dict(),
+               "physics_agreement": None if agreement is None else round(float(agreement), 4)},
         "link_names": scene.link_names,
         "joint_names": scene.joint_names,
         "qlimits": scene.qlimits.tolist(),

@@ -11,7 +11,10 @@ OUT_OF_BOUNDS = "hand_out_of_bounds"
 INIT_PENETRATION = "init_penetration"
 NEVER_REACHED = "never_reached_target"
 NOT_OPENED = "target_not_opened"
-REASONS = (ACCIDENTAL_TOUCH, OUT_OF_BOUNDS, INIT_PENETRATION, NEVER_REACHED, NOT_OPENED)
+# Physics touched where the labels see no contact: the share of PhysX contact points with a labelled contact
+# sample within agreement_radius is below physics_agreement (record/episode.py computes it as labels would).
+PHYSICS_LABEL_MISMATCH = "physics_label_mismatch"
+REASONS = (ACCIDENTAL_TOUCH, OUT_OF_BOUNDS, INIT_PENETRATION, NEVER_REACHED, NOT_OPENED, PHYSICS_LABEL_MISMATCH)
 
 
 @dataclass(frozen=True)
@@ -23,6 +26,9 @@ class QAConfig:
     penetration: float = 0.004  # m of penetration allowed in the first frames
     init_frames: int = 3  # frames checked for initial penetration
     min_opening: float = 0.2  # fraction of the target joint's range it must open
+    physics_agreement: float = 0.9  # least share of PhysX contacts with a label within agreement_radius (0: off)
+    agreement_radius: float = 0.01  # m, as the label stage's stored agreement
+    label_threshold: float = 0.005  # m: the contact threshold the gate labels with (the label stage's default)
 
     def as_dict(self) -> dict:
         """Plain values for the episode attributes."""

@@ -18,7 +18,7 @@ from contactart_data.conventions.seeds import stable_seed
 from contactart_data.errors import ContactArtError
 from contactart_data.record.episode import RecordedEpisode, record_episode
 from contactart_data.record.trajectory import Trajectory, load_trajectory
-from contactart_data.store import Dataset
+from contactart_data.store import SCHEMA_VERSION, Dataset
 
 OPERATORS = ("scripted", "trajectory", "video")
 
@@ -93,6 +93,7 @@ class EpisodeTask:
     trajectory: Trajectory | None = None
     operator_attrs: dict | None = None
     hand_model: dict | None = None  # the dataset's hand-model identity (None: the active model)
+    schema_version: int = SCHEMA_VERSION  # the store's: it picks the surface-sample seed the QA gate uses
 
 
 @dataclass
@@ -119,6 +120,7 @@ class RecordSummary:
 def run_task(task: EpisodeTask) -> tuple[RecordedEpisode, int, Counter]:
     """Record one episode, retrying with the next seed while QA fails; returns the last try and the count."""
     from contactart_data.assets import load_asset_meta
+    from contactart_data.contact import surface_sample_seed
     from contactart_data.hand import load_hand_model_for
 
     meta = load_asset_meta(task.asset_dir)
@@ -128,6 +130,7 @@ def run_task(task: EpisodeTask) -> tuple[RecordedEpisode, int, Counter]:
         episode = record_episode(
             Path(task.asset_dir), meta, model, task.seed + attempt, operator=task.operator,
             trajectory=task.trajectory, fps=task.fps, sim_hz=task.sim_hz, operator_attrs=task.operator_attrs,
+            sample_seed=surface_sample_seed(meta["id"], task.schema_version),
         )
         episode.attrs["attempt"] = attempt
         if not episode.reasons:
@@ -201,7 +204,8 @@ def record_dataset(
                     continue
                 task = EpisodeTask(eid, str(folder), stable_seed(o.seed, asset_id, o.operator, k),
                                    o.operator if o.operator == "scripted" else "trajectory", o.fps, o.sim_hz,
-                                   o.max_attempts, trajectory, operator_attrs, identity)
+                                   o.max_attempts, trajectory, operator_attrs, identity,
+                                   int(ds.attrs.get("schema_version", SCHEMA_VERSION)))
                 tasks.append((task, asset_id, folder, meta))
         summary.planned = len(tasks) + summary.skipped
         _run(ds, tasks, summary, o.workers, o.keep_failed, progress)

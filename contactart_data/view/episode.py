@@ -89,8 +89,8 @@ def log_episode(
         sample_links = ep[f"{labels}/sample_links"]
         distance = ep.array(f"{labels}/distance")
         threshold = float(ep.label_attrs(labelset)["threshold"])
+    from contactart_data.contact import posed_samples
     from contactart_data.hand import load_hand_model_for, posed_vertices
-    from contactart_data.label import posed_samples
 
     model = load_hand_model_for(ds.hand_model, where=str(ds.path))
     faces = np.asarray(model.f, dtype=np.uint32)

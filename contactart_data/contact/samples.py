@@ -8,10 +8,11 @@ import numpy as np
 
 from contactart_data.assets import read_urdf
 from contactart_data.assets.mesh import link_mesh
+from contactart_data.contact.distance import point_mesh_distance
 from contactart_data.conventions.frames import pose_from_pq
+from contactart_data.conventions.seeds import stable_seed
 from contactart_data.hand import HandModel
 from contactart_data.hand.layer import posed_vertices
-from contactart_data.label.distance import point_mesh_distance
 
 # Distances are exact up to this far from the hand; beyond it they are lower bounds (distance to the hand's box).
 EXACT_WITHIN = 0.01
@@ -20,6 +21,18 @@ EXACT_WITHIN = 0.01
 # had a labelled sample within 1 cm at 4096 samples, 100% at 65536).
 AUTO_SPACING = 0.006
 AUTO_MIN, AUTO_MAX = 4096, 262144
+
+
+def surface_sample_seed(asset_id: str, schema_version: int) -> int:
+    """The seed of an instance's surface samples: it depends on the instance only, so every episode of an
+    instance shares them.
+
+    Schema 1 took the first 8 bytes of the asset id, so every `microwave-NNNN` (and every id sharing its first
+    8 characters) got the same seed: kept for schema-1 stores, so that labelling more episodes of an old store
+    matches its existing label sets. Schema 2 hashes the whole id (docs/format.md)."""
+    if schema_version < 2:
+        return int.from_bytes(asset_id.encode()[:8].ljust(8, b"\0"), "little") % (2**31)
+    return stable_seed("surface_samples", asset_id)
 
 
 def link_meshes(asset_dir: str | Path, meta: dict, link_names: list[str]) -> list[tuple[int, object]]:
@@ -111,3 +124,71 @@ def physics_agreement(
         "frames_without_physics": int(no_physics),
         "label_only_frames": label_only / no_physics if no_physics else 0.0,
     }
+
+
+def label_precision(
+    contact_position: np.ndarray, contact_offsets: np.ndarray, samples_world: np.ndarray, contact: np.ndarray,
+    radius: float = 0.01,
+) -> dict[str, float]:
+    """The precision side of `physics_agreement`: labelled_without_physics, the share of labelled contact
+    samples (over all frames) with no PhysX contact point within `radius` in their frame."""
+    labelled = unmatched = 0
+    for t in range(len(samples_world)):
+        pts = contact_position[contact_offsets[t] : contact_offsets[t + 1]]
+        lab = samples_world[t][contact[t]]
+        labelled += len(lab)
+        if not len(lab):
+            continue
+        if not len(pts):
+            unmatched += len(lab)
+            continue
+        d = np.linalg.norm(lab[:, None, :] - pts[None, :, :], axis=-1).min(axis=1)
+        unmatched += int((d > radius).sum())
+    return {"labelled_samples": int(labelled),
+            "labelled_without_physics": unmatched / labelled if labelled else float("nan")}
+
+
+def episode_agreement(
+    asset_dir: str | Path, meta: dict, link_names: list[str], link_pose: np.ndarray, contact_position: np.ndarray,
+    contact_offsets: np.ndarray, model: HandModel, hand_pose: np.ndarray, hand_shape: np.ndarray,
+    hand_trans: np.ndarray, threshold: float, seed: int, radius: float = 0.01, count: int | str = "auto",
+) -> float:
+    """`physics_agreement`'s physics_matched for a recorded episode, as the label stage would compute it (the
+    same surface samples and seed, the same hand-mesh distance and threshold), without labelling every
+    sample: only the samples within `radius` of a PhysX contact point can match one, so only their distance
+    to the hand is computed. NaN when the episode has no PhysX contact.
+
+    link_pose [T,L,7]; contact_position [C,3] with offsets [T+1]; hand_pose [T,48], hand_shape [10],
+    hand_trans [T,3]; seed: the instance's `surface_sample_seed` in the store the episode goes to."""
+    from scipy.spatial import cKDTree
+
+    if count == "auto":
+        count = auto_sample_count(asset_dir, meta, link_names)
+    points, _, links = surface_samples(asset_dir, meta, link_names, int(count), seed)
+    trees = {int(k): (cKDTree(points[links == k]), np.flatnonzero(links == k)) for k in np.unique(links)}
+    faces = np.asarray(model.f)
+    verts_all = posed_vertices(model, hand_pose, hand_shape, hand_trans)
+    matched = total = 0
+    for t in range(len(link_pose)):
+        pts = contact_position[contact_offsets[t] : contact_offsets[t + 1]].astype(np.float64)
+        if not len(pts):
+            continue
+        total += len(pts)
+        poses = [pose_from_pq(p[:3], p[3:]) for p in link_pose[t]]
+        near: dict[int, np.ndarray] = {}  # sample index -> world position, for samples within radius of a point
+        for k, (tree, index) in trees.items():
+            rot, trans = poses[k][:3, :3], poses[k][:3, 3]
+            local = (pts - trans) @ rot  # contact points in link k's frame
+            hits = sorted({j for row in tree.query_ball_point(local, radius) for j in row})
+            for j in hits:
+                near[int(index[j])] = rot @ points[index[j]] + trans
+        if not near:
+            continue
+        ids = np.fromiter(near, dtype=np.int64)
+        world = np.stack([near[i] for i in ids])
+        dist, _ = point_mesh_distance(world, verts_all[t], faces, EXACT_WITHIN)
+        labelled = world[dist < threshold]
+        if len(labelled):
+            d = np.linalg.norm(pts[:, None, :] - labelled[None, :, :], axis=-1).min(axis=1)
+            matched += int((d <= radius).sum())
+    return matched / total if total else float("nan")
