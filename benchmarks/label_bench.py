@@ -22,14 +22,14 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from contactart_data.hand import load_hand_model
-from contactart_data.label.contact import (
+from contactart_data.contact import (
     auto_sample_count,
     contact_distances,
     hand_vertices,
     posed_samples,
     surface_samples,
 )
+from contactart_data.hand import load_hand_model
 from contactart_data.record.stage import RecordOptions, record_dataset
 from contactart_data.store import Dataset
 
