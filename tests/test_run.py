@@ -22,10 +22,9 @@ TINY = {
     "seed": 0,
     "assets": {"categories": ["laptop"], "instances": 1},
     "record": {"operator": "scripted", "episodes_per_instance": 3, "fps": 5},
-    # 8 views: render + label after the record stage last long enough (seconds) for the SIGINT test to land in
-    # them; with 1 view at 64x48 the run once finished between two polls of a fresh-clone CI run, and with 4
-    # views once when the machine was loaded (the SIGINT landed during exit, return code 0).
-    "render": {"views": 8, "width": 96, "height": 72, "stereo": "none"},
+    # 4 views: render + label after the record stage last long enough (seconds) for the SIGINT test to land in
+    # them; with 1 view at 64x48 the run once finished between two polls of a fresh-clone CI run.
+    "render": {"views": 4, "width": 96, "height": 72, "stereo": "none"},
     "label": {"threshold": 0.005, "points": 128, "depth": "clean", "surface_samples": 4096},
     "tag": "v1",
 }
@@ -64,8 +63,12 @@ def test_run_resumes_after_sigint(tmp_path):
     recipe = tmp_path / "tiny.yaml"
     recipe.write_text(yaml.safe_dump(TINY))
     out = tmp_path / "ds"
+    # SIGINT as a terminal delivers it: a suite started in the background by a non-interactive shell (`cmd &`)
+    # hands its children SIGINT ignored, and Python then installs no KeyboardInterrupt handler (the run
+    # finished with return code 0 in two such runs of the suite here).
     proc = subprocess.Popen([EXE, "run", str(recipe), "--out", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 300
     while len(_episodes(out)) < 3 and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
@@ -83,7 +86,7 @@ def test_run_resumes_after_sigint(tmp_path):
     assert ds.episode_ids() == before  # same episodes, no duplicates
     assert "v1" in ds.tags()
     info = ds.info()
-    assert info["views"] == 24  # 3 episodes x 8 views
+    assert info["views"] == 12  # 3 episodes x 4 views
     for eid in ds.episode_ids():
         sets = ds.episode(eid).label_sets()
         assert "object_s4096_t5mm" in sets and "pc_v0_clean_n128_t5mm" in sets
