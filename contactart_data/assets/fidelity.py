@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from contactart_data.assets.mesh import link_mesh, load_mesh_file
+from contactart_data.assets.mesh import geom_mesh, link_mesh
 from contactart_data.assets.urdf import Robot
 
 SAMPLES = 4000  # surface samples per link (union of its pieces)
@@ -29,17 +29,7 @@ INSIDE_TOL = 1e-4  # m: a sample on a face shared with another piece counts as i
 def collision_pieces(robot: Robot, link_name: str, base_dir: str | Path) -> list[trimesh.Trimesh]:
     """The convex pieces physics collides for a link, in the link frame: a box element as its box, a mesh
     element as the convex hull of its file (SAPIEN convexifies a mesh file as a whole)."""
-    pieces = []
-    for geom in robot.link(link_name).collisions:
-        if geom.kind == "mesh":
-            mesh = load_mesh_file(Path(base_dir) / geom.filename).copy()
-            mesh.apply_transform(np.diag([*geom.size, 1.0]))
-            hull = mesh.convex_hull
-        else:
-            hull = trimesh.creation.box(extents=geom.size)
-        hull.apply_transform(geom.origin)
-        pieces.append(hull)
-    return pieces
+    return [geom_mesh(geom, base_dir, hull=True) for geom in robot.link(link_name).collisions]
 
 
 def _inside(points: np.ndarray, piece: trimesh.Trimesh, tol: float) -> np.ndarray:

@@ -150,18 +150,24 @@ def load_mesh_file(path: Path) -> trimesh.Trimesh:
     return mesh
 
 
+def geom_mesh(geom, base_dir: str | Path, hull: bool = False) -> trimesh.Trimesh:
+    """One URDF visual or collision element as a mesh in its link's frame: the mesh file scaled by `size` (its
+    convex hull with `hull`, as SAPIEN collides it), or the box, moved by its origin (a new Trimesh)."""
+    if geom.kind == "mesh":
+        mesh = load_mesh_file(Path(base_dir) / geom.filename).copy()
+        if not np.allclose(geom.size, 1.0):
+            mesh.apply_transform(np.diag([*geom.size, 1.0]))
+        if hull:
+            mesh = mesh.convex_hull
+    else:
+        mesh = trimesh.creation.box(extents=geom.size)
+    mesh.apply_transform(geom.origin)
+    return mesh
+
+
 def link_mesh(robot: Robot, link_name: str, base_dir: str | Path) -> trimesh.Trimesh | None:
     """All visual meshes of a link, concatenated, in the link's frame (None when it has none)."""
-    parts = []
-    for geom in robot.link(link_name).visuals:
-        if geom.kind == "mesh":
-            mesh = load_mesh_file(Path(base_dir) / geom.filename).copy()
-            if not np.allclose(geom.size, 1.0):
-                mesh.apply_transform(np.diag([*geom.size, 1.0]))
-        else:
-            mesh = trimesh.creation.box(extents=geom.size)
-        mesh.apply_transform(geom.origin)
-        parts.append(mesh)
+    parts = [geom_mesh(geom, base_dir) for geom in robot.link(link_name).visuals]
     if not parts:
         return None
     return trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]

@@ -21,7 +21,7 @@ import trimesh
 
 from contactart_data.assets.decompose import CACHE_DIR, COACD_PARAMS, cache_key, coacd_version, decompose
 from contactart_data.assets.fidelity import asset_fidelity, surface_samples
-from contactart_data.assets.mesh import link_mesh, load_mesh_file
+from contactart_data.assets.mesh import geom_mesh, link_mesh, load_mesh_file
 from contactart_data.assets.meta import (
     META_FILE,
     URDF_FILE,
@@ -252,18 +252,6 @@ HULL_TOLERANCE = 0.002
 SHARED_CACHE_ENV = "CONTACTART_COACD_CACHE"
 
 
-def _element_mesh(geom: Geom, folder: Path) -> trimesh.Trimesh:
-    """One collision element (as placed: scaled, in the link frame) as a mesh."""
-    if geom.kind == "mesh":
-        mesh = load_mesh_file(folder / geom.filename).copy()
-        mesh.apply_transform(np.diag([*geom.size, 1.0]))
-    else:
-        mesh = trimesh.creation.box(extents=geom.size)
-    mesh.apply_transform(geom.origin)
-    mesh.merge_vertices()
-    return mesh
-
-
 def hull_deviation(mesh: trimesh.Trimesh, samples: int = 1000) -> float:
     """p95 distance (m) from the surface of the mesh's convex hull (what SAPIEN collides) to the mesh."""
     points, _ = trimesh.sample.sample_surface(mesh.convex_hull, samples, seed=0)
@@ -271,22 +259,21 @@ def hull_deviation(mesh: trimesh.Trimesh, samples: int = 1000) -> float:
     return float(np.percentile(dist, 95))
 
 
-def _decomposed(mesh: trimesh.Trimesh, tmp: Path, previous: Path, what: str) -> tuple[Path, bool]:
+def _decomposed(mesh: trimesh.Trimesh, tmp: Path, previous: Path, what: str) -> Path:
     """The folder (relative to the asset) of CoACD's pieces of `mesh`: from the previous import's folder or
-    the shared cache when either holds its key, else computed (and added to the shared cache). Returns
-    (relative folder, whether CoACD ran)."""
+    the shared cache when either holds its key, else computed (and added to the shared cache)."""
     key = cache_key(mesh.vertices, mesh.faces, COACD_PARAMS)
     rel = Path(CACHE_DIR) / key
     dest = tmp / rel
     shared = Path(os.environ[SHARED_CACHE_ENV]) / key if os.environ.get(SHARED_CACHE_ENV) else None
     if (dest / "done").is_file():
-        return rel, False
+        return rel
     if (previous / rel / "done").is_file():
         shutil.copytree(previous / rel, dest)
-        return rel, False
+        return rel
     if shared is not None and (shared / "done").is_file():
         shutil.copytree(shared, dest)
-        return rel, False
+        return rel
     pieces = decompose(mesh.vertices, mesh.faces, COACD_PARAMS, what=what)
     dest.mkdir(parents=True)
     for j, (v, f) in enumerate(pieces):
@@ -298,16 +285,16 @@ def _decomposed(mesh: trimesh.Trimesh, tmp: Path, previous: Path, what: str) -> 
         with contextlib.suppress(OSError):  # another process got there first: the same pieces
             os.replace(tmp_shared, shared)
         shutil.rmtree(tmp_shared, ignore_errors=True)
-    return rel, True
+    return rel
 
 
-def _decompose_links(robot: Robot, tmp: Path, previous: Path, on_link=None) -> tuple[dict, dict, int]:
+def _decompose_links(robot: Robot, tmp: Path, previous: Path, on_link=None) -> tuple[dict, dict]:
     """Per link (that has collisions), the collision elements physics should use, made from its visual meshes:
     each mesh whose convex hull stays within HULL_TOLERANCE of it (p95) as it is, every other one as CoACD's
     convex pieces of it (written to tmp/collision/<key>/piece_<i>.obj) unless those lie no closer to it (p95)
-    than its hull. Returns ({link: [Geom]}, {link: summed volume of those convex pieces,
-    the volume-ratio reference}, elements decomposed by CoACD in this call)."""
-    geoms, volumes, computed = {}, {}, 0
+    than its hull. Returns ({link: [Geom]}, {link: summed volume of those convex pieces, the volume-ratio
+    reference})."""
+    geoms, volumes = {}, {}
     names = [link.name for link in robot.links if link.collisions and link.visuals]
     for i, name in enumerate(names):
         geoms[name], volumes[name] = [], 0.0
@@ -316,29 +303,29 @@ def _decompose_links(robot: Robot, tmp: Path, previous: Path, on_link=None) -> t
         # its visual shell, each convex to within 2 mm).
         for k, visual in enumerate(robot.link(name).visuals):
             geom = Geom(visual.kind, visual.origin, visual.size, visual.filename)
-            mesh = _element_mesh(geom, tmp)
+            mesh = geom_mesh(geom, tmp)
+            mesh.merge_vertices()
             hull = hull_deviation(mesh)
-            if hull <= HULL_TOLERANCE:
-                geoms[name].append(geom)
-                volumes[name] += float(mesh.convex_hull.volume)
-                continue
-            rel, ran = _decomposed(mesh, tmp, previous, f"visual {k} of link {name} ({geom.filename})")
-            computed += ran
-            pieces = [load_mesh_file(p).convex_hull for p in sorted((tmp / rel).glob("piece_*.obj"))]
-            _, dist, _ = trimesh.proximity.closest_point(mesh, surface_samples(pieces, 1000))
-            if float(np.percentile(dist, 95)) >= hull:
+            keep = hull <= HULL_TOLERANCE
+            if not keep:
+                rel = _decomposed(mesh, tmp, previous, f"visual {k} of link {name} ({geom.filename})")
+                files = sorted((tmp / rel).glob("piece_*.obj"))
+                pieces = [load_mesh_file(f).convex_hull for f in files]
+                _, dist, _ = trimesh.proximity.closest_point(mesh, surface_samples(pieces, 1000))
                 # CoACD's manifold preprocessing offsets its pieces by up to half a voxel (1/100 of the mesh's
                 # size): on a shallow recess the offset pieces lie farther from the mesh than its hull does
                 # (laptop 10211's base plate: hull p95 5.4 mm, pieces 7 mm). Keep the better of the two.
+                keep = float(np.percentile(dist, 95)) >= hull
+            if keep:
                 geoms[name].append(geom)
                 volumes[name] += float(mesh.convex_hull.volume)
                 continue
-            for piece, hull_mesh in zip(sorted((tmp / rel).glob("piece_*.obj")), pieces, strict=True):
-                geoms[name].append(Geom("mesh", np.eye(4), np.ones(3), str(rel / piece.name)))
-                volumes[name] += float(hull_mesh.volume)
+            for f, piece in zip(files, pieces, strict=True):
+                geoms[name].append(Geom("mesh", np.eye(4), np.ones(3), str(rel / f.name)))
+                volumes[name] += float(piece.volume)
         if on_link is not None:
             on_link(i + 1, len(names), name)
-    return geoms, volumes, computed
+    return geoms, volumes
 
 
 def import_partnet(
@@ -394,7 +381,7 @@ def import_partnet(
         # Metadata (and its slot check) first: a part no slot takes fails in a second, before minutes of CoACD.
         describe(placed, tmp, asset_id=asset_id, category=category, source=source, roles=roles,
                  semantics=semantics, targets=targets)
-        convex, volumes, _ = _decompose_links(placed, tmp, Path(out_dir) / asset_id, on_link)
+        convex, volumes = _decompose_links(placed, tmp, Path(out_dir) / asset_id, on_link)
         fidelity_original = None
         if collision == "coacd":
             fidelity_original = asset_fidelity(placed, tmp, volumes)
