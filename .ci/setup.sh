@@ -5,7 +5,7 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 VENV=.venv
 TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
-EXTRAS=${EXTRAS:-dev,video}
+EXTRAS=${EXTRAS:-dev,video,maniskill,lerobot}
 
 log() { printf '[setup] %s\n' "$*"; }
 
@@ -89,6 +89,27 @@ assert cv2.StereoSGBM_create is not None
 print(f"[setup] ok: sapien {sapien.__version__}, zarr {zarr.__version__}, icechunk {icechunk.__version__}, "
       f"torch {torch.__version__}, cv2 {cv2.__version__}")
 PY
+case ",$EXTRAS," in
+    *,lerobot,*)
+        # LeRobot's own reader, for tests/test_interop_lerobot.py and tools/lerobot_check.py (docs/interop.md).
+        # lerobot 0.4.4 (the newest for Python 3.11) pins torch<2.11: its full install pulls CUDA torch (~4.4 GB),
+        # so it goes in without its dependencies, beside the few its dataset reader imports. torchcodec 0.13.0 is
+        # the CPU build that loads beside torch 2.13 (0.10, 0.14, 0.17 and 1.0 do not); it decodes with Debian's
+        # FFmpeg 5.1 libraries. pip warns about lerobot's pins; the reader works (measured, 2026-12-15).
+        log "LeRobot reader: lerobot 0.4.4 --no-deps, torchcodec 0.13.0, datasets, accelerate"
+        $PIP install -q --no-deps "lerobot==0.4.4" "torchcodec==0.13.0"
+        $PIP install -q "datasets>=4.0.0,<5.0.0" "huggingface-hub>=0.34.2,<0.36.0" "accelerate>=1.10.0,<2.0.0" pillow
+        if command -v dpkg >/dev/null 2>&1 && ! dpkg-query -W -f='${Status}' libavcodec59 2>/dev/null | grep -q "ok installed"; then
+            if [ "$(id -u)" = 0 ]; then
+                log "FFmpeg 5.1 libraries for torchcodec (apt)"
+                apt-get update -q
+                DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends libavcodec59 \
+                    libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8
+            else
+                log "torchcodec needs Debian's FFmpeg 5.1 libraries (libavcodec59 ...): run as root to install them"
+            fi
+        fi ;;
+esac
 case ",$EXTRAS," in
     *,video,*)
         # MediaPipe's hand model, built once from the mediapipe 0.10.21 wheel (Apache-2.0 tflite files).

@@ -21,6 +21,7 @@ _STAGE_COMMANDS: list[tuple[str, str]] = [
     ("contactart_data.view.cli", "commands"),
     ("contactart_data.recipe.cli", "commands"),
     ("contactart_data.model.cli", "commands"),
+    ("contactart_data.interop.cli", "commands"),
 ]
 
 

@@ -25,3 +25,7 @@ class AssetError(ContactArtError):
 
 class HandModelError(ContactArtError):
     """A hand model file is missing or malformed."""
+
+
+class InteropError(ContactArtError):
+    """An export or import to another tool's format (ManiSkill3, HDF5, LeRobot) cannot proceed."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -55,3 +56,47 @@ def hand_video() -> Path:
         pytest.skip(f"shared hand video not found at {HAND_VIDEO} (needs ../shared beside the checkout)")
     return HAND_VIDEO
 
+
+# The store `small_dataset` builds: what `contactart run` makes of this recipe (recipe/run.py), kept small.
+SMALL_RECIPE = {
+    "name": "small",
+    "description": "test fixture: 2 categories x 1 instance x 1 scripted episode, 2 views at 160x120 with D415 stereo",
+    "seed": 0,
+    "assets": {"categories": ["laptop", "microwave"], "instances": 1},
+    "record": {"operator": "scripted", "episodes_per_instance": 1, "fps": 5},
+    # stereo_width 212: the quickstart's half-resolution IR pair (424 for 320 wide), halved again for 160.
+    "render": {"views": 2, "width": 160, "height": 120, "stereo": "d415", "stereo_width": 212,
+               "cameras": "hemisphere"},
+    "label": {"threshold": 0.005, "points": 256, "depth": "stereo", "surface_samples": 4096},
+    "split": {"seed": 0},
+    "tag": "v1",
+}
+
+
+def _tree_state(path: Path) -> list[tuple[str, int, int]]:
+    return sorted((str(p.relative_to(path)), p.stat().st_size, p.stat().st_mtime_ns)
+                  for p in path.rglob("*") if p.is_file())
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory) -> Iterator[Path]:
+    """A small but complete store, built once per session by the library calls of `contactart run`
+    (load_recipe + run_recipe of SMALL_RECIPE): laptop and microwave, 1 instance and 1 scripted episode each
+    (fps 5: 20-23 frames), assets bundled, sim arrays with contacts and hand_qpos, 2 views at 160x120 (rgb,
+    depth, segmentation, stereo_depth), an object contact set and one stereo point-cloud set (256 points) per
+    view, tagged v1. About 20 s on 2 idle cores.
+
+    Read-only: a test that writes copies it first (shutil.copytree). The session ends with an error if any of
+    its files changed."""
+    import yaml
+
+    from contactart_data.recipe import load_recipe, run_recipe
+
+    folder = tmp_path_factory.mktemp("small-dataset")
+    recipe = folder / "small.yaml"
+    recipe.write_text(yaml.safe_dump(SMALL_RECIPE))
+    store = folder / "store"
+    run_recipe(load_recipe(recipe), out=str(store), progress=False)
+    before = _tree_state(store)
+    yield store
+    assert _tree_state(store) == before, f"a test modified the shared small_dataset at {store} (copy it first)"

@@ -46,6 +46,8 @@ ALLOWED: dict[str, frozenset[str]] = {
     "loaders": _UNDER_STAGES | {"assets", "hand", "contact", "record", "render", "label"},
     # the model package (issue 14): loaders, hand, conventions and errors only; it never opens the store itself
     "model": _BASE | {"hand", "loaders"},
+    # export/import to other tools' formats (issue 18): reads the store, rebuilds scenes from assets and hand
+    "interop": _UNDER_STAGES | {"assets", "hand", "record", "render", "label"},
     # tools over all stages
     "view": _ANY,
     "recipe": _ANY,

@@ -172,6 +172,92 @@ def _frame_z(z: np.ndarray, origin: np.ndarray) -> np.ndarray:
     return m
 
 
+def add_hand_links(
+    builder,
+    model: HandModel,
+    rest_joints: np.ndarray,
+    rest_keypoints: np.ndarray,
+    rest_vertices: np.ndarray,
+    limits: np.ndarray,
+    material,
+    density: float,
+    name: str,
+    workdir: Path,
+) -> dict[str, tuple[float, float]]:
+    """Add the hand's links, joints and colliders (the kinematics in the module docstring) to an articulation
+    builder: SAPIEN's `scene.create_articulation_builder()` or ManiSkill's, which share the link builder. The
+    palm's convex hull is written to `workdir/palm.obj`, which must exist until the builder has built.
+
+    rest_joints [16, 3], rest_keypoints [21, 3], rest_vertices [V, 3]: the hand at rest (zero pose) at its shape;
+    limits [16, 3, 2]: joint_limits(side). Returns each collider's size (palm: extents; fingers: radius, length).
+    """
+    groups = [1, 1, 1 << 15, HAND_COLLISION_ID]
+
+    base = builder.create_link_builder()
+    base.set_name(f"{name}_base")
+    parent = base
+    # 6-DoF root: three prismatic then three revolute joints, helpers in between.
+    for i, (kind, axis) in enumerate(
+        [
+            ("prismatic", "x"),
+            ("prismatic", "y"),
+            ("prismatic", "z"),
+            ("revolute", "x"),
+            ("revolute", "y"),
+            ("revolute", "z"),
+        ]
+    ):
+        link = builder.create_link_builder(parent)
+        link.set_name(
+            f"{name}_root_{'t' if kind == 'prismatic' else 'r'}{axis}" if i < 5 else f"{name}_wrist"
+        )
+        root_limits = [[-10.0, 10.0]] if kind == "prismatic" else [[-np.inf, np.inf]]
+        link.set_joint_name(f"root_{'t' if kind == 'prismatic' else 'r'}{axis}")
+        link.set_joint_properties(kind, root_limits, _AXIS_POSE[axis], _AXIS_POSE[axis])
+        if i < 5:
+            link.set_mass_and_inertia(1e-3, sapien.Pose(), [1e-7, 1e-7, 1e-7])
+        parent = link
+    links = {0: parent}
+    colliders = hand_colliders(model, rest_joints, rest_keypoints, rest_vertices)
+    palm = colliders["wrist"]["vertices"] - rest_joints[0]  # in the wrist frame (axes = rest frame)
+    hull_file = Path(workdir) / "palm.obj"
+    from scipy.spatial import ConvexHull
+
+    faces = ConvexHull(palm).simplices + 1
+    hull_file.write_text("".join(f"v {x:.9f} {y:.9f} {z:.9f}\n" for x, y, z in palm)
+                         + "".join(f"f {a} {b} {c}\n" for a, b, c in faces))
+    links[0].add_convex_collision_from_file(str(hull_file), sapien.Pose(), (1.0, 1.0, 1.0), material, density)
+    collider_sizes: dict[str, tuple[float, float]] = {"wrist": tuple(float(x) for x in np.ptp(palm, 0))}
+    for j in range(1, NUM_JOINTS):
+        p = PARENTS[j]
+        offset = rest_joints[j] - rest_joints[p]
+        prev = links[p]
+        for k, axis in enumerate("xyz"):
+            link = builder.create_link_builder(prev)
+            link.set_name(f"{name}_{JOINT_NAMES[j]}" + ("" if axis == "z" else f"_{axis}"))
+            link.set_joint_name(f"{JOINT_NAMES[j]}_{axis}")
+            pose_in_parent = sapien.Pose(
+                p=offset.tolist() if k == 0 else [0.0, 0.0, 0.0], q=_AXIS_POSE[axis].q
+            )
+            link.set_joint_properties(
+                "revolute", [limits[j, k].tolist()], pose_in_parent, _AXIS_POSE[axis]
+            )
+            if axis != "z":
+                link.set_mass_and_inertia(1e-3, sapien.Pose(), [1e-7, 1e-7, 1e-7])
+            prev = link
+        links[j] = prev
+        cap = colliders[JOINT_NAMES[j]]
+        start, end, radius = cap["start"], cap["end"], cap["radius"]
+        pose, half = _capsule_pose(start, end)
+        links[j].add_capsule_collision(
+            sapien.Pose(p=pose.p, q=pose.q), radius, max(half, 1e-4), material, density
+        )
+        collider_sizes[JOINT_NAMES[j]] = (radius, 2.0 * half)
+    for lb in builder.link_builders:
+        lb.collision_groups = groups
+    return collider_sizes
+
+
 class SimHand:
     """A MANO-shaped physical hand in a SAPIEN scene: set_target(pose, trans), step(), read_mano()."""
 
@@ -199,73 +285,12 @@ class SimHand:
         self.rest_joints = rest.joints[0].numpy()  # [16, 3]
         self.rest_keypoints = rest.keypoints[0].numpy()
         rest_verts = rest.vertices[0].numpy()
-        material = scene.create_physical_material(friction, friction, 0.0)
-        groups = [1, 1, 1 << 15, HAND_COLLISION_ID]
-
         builder = scene.create_articulation_builder()
-        base = builder.create_link_builder()
-        base.set_name(f"{name}_base")
-        parent = base
-        # 6-DoF root: three prismatic then three revolute joints, helpers in between.
-        for i, (kind, axis) in enumerate(
-            [
-                ("prismatic", "x"),
-                ("prismatic", "y"),
-                ("prismatic", "z"),
-                ("revolute", "x"),
-                ("revolute", "y"),
-                ("revolute", "z"),
-            ]
-        ):
-            link = builder.create_link_builder(parent)
-            link.set_name(
-                f"{name}_root_{'t' if kind == 'prismatic' else 'r'}{axis}" if i < 5 else f"{name}_wrist"
-            )
-            limits = [[-10.0, 10.0]] if kind == "prismatic" else [[-np.inf, np.inf]]
-            link.set_joint_name(f"root_{'t' if kind == 'prismatic' else 'r'}{axis}")
-            link.set_joint_properties(kind, limits, _AXIS_POSE[axis], _AXIS_POSE[axis])
-            if i < 5:
-                link.set_mass_and_inertia(1e-3, sapien.Pose(), [1e-7, 1e-7, 1e-7])
-            parent = link
-        links = {0: parent}
-        colliders = hand_colliders(self.model, self.rest_joints, self.rest_keypoints, rest_verts)
-        palm = colliders["wrist"]["vertices"] - self.rest_joints[0]  # in the wrist frame (axes = rest frame)
         hull_dir = tempfile.TemporaryDirectory(prefix="contactart-palm-")  # SAPIEN reads it when it builds
-        hull_file = Path(hull_dir.name) / "palm.obj"
-        from scipy.spatial import ConvexHull
-
-        faces = ConvexHull(palm).simplices + 1
-        hull_file.write_text("".join(f"v {x:.9f} {y:.9f} {z:.9f}\n" for x, y, z in palm)
-                             + "".join(f"f {a} {b} {c}\n" for a, b, c in faces))
-        links[0].add_convex_collision_from_file(str(hull_file), sapien.Pose(), (1.0, 1.0, 1.0), material, density)
-        self.collider_sizes: dict[str, tuple[float, float]] = {"wrist": tuple(float(x) for x in np.ptp(palm, 0))}
-        for j in range(1, NUM_JOINTS):
-            p = PARENTS[j]
-            offset = self.rest_joints[j] - self.rest_joints[p]
-            prev = links[p]
-            for k, axis in enumerate("xyz"):
-                link = builder.create_link_builder(prev)
-                link.set_name(f"{name}_{JOINT_NAMES[j]}" + ("" if axis == "z" else f"_{axis}"))
-                link.set_joint_name(f"{JOINT_NAMES[j]}_{axis}")
-                pose_in_parent = sapien.Pose(
-                    p=offset.tolist() if k == 0 else [0.0, 0.0, 0.0], q=_AXIS_POSE[axis].q
-                )
-                link.set_joint_properties(
-                    "revolute", [self.limits[j, k].tolist()], pose_in_parent, _AXIS_POSE[axis]
-                )
-                if axis != "z":
-                    link.set_mass_and_inertia(1e-3, sapien.Pose(), [1e-7, 1e-7, 1e-7])
-                prev = link
-            links[j] = prev
-            cap = colliders[JOINT_NAMES[j]]
-            start, end, radius = cap["start"], cap["end"], cap["radius"]
-            pose, half = _capsule_pose(start, end)
-            links[j].add_capsule_collision(
-                sapien.Pose(p=pose.p, q=pose.q), radius, max(half, 1e-4), material, density
-            )
-            self.collider_sizes[JOINT_NAMES[j]] = (radius, 2.0 * half)
-        for lb in builder.link_builders:
-            lb.collision_groups = groups
+        self.collider_sizes = add_hand_links(
+            builder, self.model, self.rest_joints, self.rest_keypoints, rest_verts, self.limits,
+            sapien.physx.PhysxMaterial(friction, friction, 0.0), density, name, Path(hull_dir.name),
+        )
         builder.set_scene(scene)
         self.articulation = builder.build(fix_root_link=True)
         hull_dir.cleanup()

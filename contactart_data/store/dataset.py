@@ -660,6 +660,12 @@ class WriteBatch:
         """Whether the episode exists at the branch tip this batch started from, or in the batch."""
         return episode_id in self.root["episodes"]
 
+    def replace_root_attrs(self, attrs: dict[str, Any]) -> None:
+        """Replace the root attributes as a whole (a store rebuilt from an export: interop/hdf5.py), after checking
+        them against schemas/root_attrs.schema.json; committed with the batch like everything else."""
+        check_attrs(attrs, "root_attrs.schema.json", "/")
+        self.root.attrs.put(dict(attrs))
+
     def add_episode(self, episode_id: str, attrs: dict[str, Any], arrays: dict[str, Any]) -> bool:
         """Add one episode; returns False (and writes nothing) when it already exists."""
         _check_name("episode", episode_id)
