@@ -1,7 +1,9 @@
 """Store benchmark: write MB/s and random-access read samples/s, next to raw disk and raw chunk decoding.
 
 Run: .venv/bin/python benchmarks/store_bench.py [--frames 12] [--views 8] [--repeats 3] [--dir /tmp]
+                                               [--checksums-only]
 Prints a table of medians over --repeats runs; each store figure comes with its same-run baseline and ratio.
+First the cost of the per-chunk CRC32C checksums: the same data written and read with and without them.
 """
 
 from __future__ import annotations
@@ -180,6 +182,52 @@ def unsharded_variant(folder: Path, views: list[tuple[dict, dict]], n_frames: in
     return files, rate
 
 
+def checksum_cost(folder: Path, n_frames: int, n_views: int, seed: int, passes: int = 5) -> dict:
+    """The same episode and views written with the store's codecs (Blosc + CRC32C per chunk) and without the
+    CRC32C (Blosc only, as before 2026-12-15), in the same run: write throughput, and random full frame-view
+    reads (rgb + depth + segmentation) through EpisodeReader.read, 0 workers, the same order in both stores.
+    Read passes alternate between the stores (the first pass of a process reads slower), median of `passes`."""
+    import contactart_data.store.dataset as store_dataset
+
+    views = [rendered_like_view(seed * 100 + v, n_frames) for v in range(n_views)]
+    raw_bytes = sum(a.nbytes for _, arrays in views for a in arrays.values())
+    attrs, arrays = synthetic_episode(seed, n_frames=n_frames)
+    order = [(str(v), t) for v in range(n_views) for t in range(n_frames)]
+    order = [order[i] for i in np.random.default_rng(seed).permutation(len(order))]
+    with_crc = store_dataset.compressors
+    out, readers = {}, {}
+    for label, codecs in (("crc", with_crc), ("plain", lambda dtype: [store_dataset.compressor(dtype)])):
+        store_dataset.compressors = codecs
+        try:
+            path = folder / f"checksum-{label}-{seed}"
+            ds = Dataset.create(path, categories=["laptop"])
+            t = time.perf_counter()
+            with ds.write("bench") as batch:
+                batch.add_episode("ep0", attrs, arrays)
+                for v, (vattrs, varrays) in enumerate(views):
+                    batch.add_view("ep0", str(v), vattrs, varrays)
+            out[f"{label}_write_MBps"] = raw_bytes / 1e6 / (time.perf_counter() - t)
+        finally:
+            store_dataset.compressors = with_crc
+        readers[label] = Dataset.open(path).episode("ep0")
+        for v in range(n_views):  # open every array outside the timing
+            for k in ("rgb", "depth", "segmentation"):
+                readers[label].read(f"views/{v}/{k}", 0)
+    rates: dict[str, list[float]] = {"crc": [], "plain": []}
+    for k in range(passes):
+        for label in (("crc", "plain") if k % 2 == 0 else ("plain", "crc")):
+            ep = readers[label]
+            t = time.perf_counter()
+            for v, frame in order:
+                for key in ("rgb", "depth", "segmentation"):
+                    ep.read(f"views/{v}/{key}", frame)
+            rates[label].append(len(order) / (time.perf_counter() - t))
+    for label in rates:
+        out[f"{label}_read"] = statistics.median(rates[label])
+        shutil.rmtree(folder / f"checksum-{label}-{seed}")
+    return out
+
+
 def count_files(path: Path) -> int:
     return sum(1 for f in path.rglob("*") if f.is_file())
 
@@ -230,13 +278,28 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--dir", default=None, help="Folder for the temporary stores (default: system temp).")
+    parser.add_argument("--checksums-only", action="store_true",
+                        help="Only the checksum cost: the same data with and without per-chunk CRC32C.")
     args = parser.parse_args()
     torch.set_num_threads(1)
     folder = Path(tempfile.mkdtemp(prefix="store_bench_", dir=args.dir))
     try:
-        runs = [one_run(folder, args.frames, args.views, seed) for seed in range(args.repeats)]
+        sums = [checksum_cost(folder, args.frames, args.views, seed) for seed in range(args.repeats)]
+        runs = [] if args.checksums_only else [one_run(folder, args.frames, args.views, seed)
+                                               for seed in range(args.repeats)]
     finally:
         shutil.rmtree(folder, ignore_errors=True)
+    cs = {k: statistics.median(r[k] for r in sums) for k in sums[0]}
+    print(f"store_bench checksums  {time.strftime('%Y-%m-%d')}  {platform.node()}  {os.cpu_count()} cpus  "
+          f"{args.views} views x {args.frames} frames, median of {args.repeats} runs")
+    print(f"{'figure':44s} {'CRC32C':>10s} {'without':>10s} {'ratio':>7s}")
+    print(f"{'write MB/s (raw bytes in / s)':44s} {cs['crc_write_MBps']:10.1f} {cs['plain_write_MBps']:10.1f} "
+          f"{cs['crc_write_MBps'] / cs['plain_write_MBps']:7.2f}")
+    print(f"{'read frame-views/s, 0 workers (EpisodeReader)':44s} {cs['crc_read']:10.1f} {cs['plain_read']:10.1f} "
+          f"{cs['crc_read'] / cs['plain_read']:7.2f}")
+    print("checksum runs:", [{k: round(v, 1) for k, v in r.items()} for r in sums])
+    if args.checksums_only:
+        return
     med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
     print(f"store_bench  {time.strftime('%Y-%m-%d')}  {platform.node()}  {os.cpu_count()} cpus  "
           f"{args.views} views x {args.frames} frames of {W}x{H} rgb+depth+seg, median of {args.repeats} runs")

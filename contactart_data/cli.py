@@ -25,12 +25,39 @@ _STAGE_COMMANDS: list[tuple[str, str]] = [
 ]
 
 
+def _foreign_error(exc: BaseException) -> str | None:
+    """One line for an error raised by a library underneath (the file system, icechunk, zarr) that reached the
+    CLI without a message of ours; None for a bug (a traceback is then the useful output)."""
+    from contactart_data.store.dataset import storage_failure
+
+    why = storage_failure(exc)
+    if why:
+        where = f" {exc.filename}" if isinstance(exc, OSError) and exc.filename else ""
+        return f"{why}{where}; everything committed is intact (re-run to resume)"
+    if isinstance(exc, OSError):
+        return f"{exc.strerror or exc}" + (f": {exc.filename}" if exc.filename else "")
+    import icechunk
+
+    if isinstance(exc, icechunk.IcechunkError):
+        lines = [ln.strip(" x|") for ln in str(exc).splitlines() if ln.strip(" x|")]
+        return f"the store refused the operation: {lines[0] if lines else type(exc).__name__}"
+    return None
+
+
 class _Main(click.Group):
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
         except ContactArtError as exc:
             click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+        except (OSError, Exception) as exc:  # noqa: B014 - OSError first: the common case
+            if isinstance(exc, click.exceptions.ClickException | click.exceptions.Exit | click.exceptions.Abort):
+                raise
+            line = _foreign_error(exc)
+            if line is None:
+                raise
+            click.echo(f"error: {line}", err=True)
             sys.exit(2)
         except KeyboardInterrupt:
             click.echo("interrupted; finished work is committed, re-run the same command to resume", err=True)

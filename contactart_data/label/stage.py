@@ -147,8 +147,8 @@ def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_point
     links = ep.attrs["link_names"]
     K = np.asarray(vattrs["intrinsics"], dtype=np.float64)
     E = np.asarray(vattrs["extrinsics"], dtype=np.float64)
-    seg_a, clean_a = ep.array(f"views/{view}/segmentation"), ep.array(f"views/{view}/depth")
-    depth_a = ep.array(f"views/{view}/stereo_depth") if depth_kind == "stereo" else clean_a
+    seg_a, clean_a = ep.lazy(f"views/{view}/segmentation"), ep.lazy(f"views/{view}/depth")
+    depth_a = ep.lazy(f"views/{view}/stereo_depth") if depth_kind == "stereo" else clean_a
     link_pose, qpos = ep["sim/link_pose"], ep["sim/qpos"]
     pose, shape, trans = ep["sim/hand_pose"], ep["sim/hand_shape"], ep["sim/hand_trans"]
     keypoints = ep["sim/hand_keypoints"]

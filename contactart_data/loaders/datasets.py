@@ -503,7 +503,7 @@ class FrameDataset(_StoreDataset):
         ep = self._episode(k)
         out = {}
         for key in self.keys:
-            img = ep.array(f"views/{view}/{key}")[t]
+            img = ep.read(f"views/{view}/{key}", t)
             out[key] = img.astype(np.int64) if key == "segmentation" else img
         return out
 
@@ -544,7 +544,7 @@ class SequenceDataset(PointCloudDataset):
             ep = self._episode(k)
             for f, st in zip(frames, steps, strict=True):
                 for key in self._images_for:
-                    st[key] = ep.array(f"views/{v}/{key}")[int(f)]
+                    st[key] = ep.read(f"views/{v}/{key}", int(f))
         names = [x for x in steps[0] if not x.startswith("_") and (self.keys is None or x in self.keys)]
         s: dict[str, Any] = {x: np.stack([st[x] for st in steps]) for x in names}
         s["window_frames"] = frames

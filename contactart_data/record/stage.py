@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import multiprocessing as mp
 import os
 import tempfile
@@ -196,7 +197,7 @@ def record_dataset(
                 from contactart_data.record.video import VideoOptions, video_trajectory
 
                 trajectory, report = video_trajectory(o.input, meta, VideoOptions(fps=o.fps), hand_model=model)
-                operator_attrs = {"type": "video", "input": str(o.input), **report.as_dict()}
+                operator_attrs = {"type": "video", **video_input_attrs(o.input), **report.as_dict()}
             for k in range(o.episodes_per_instance):
                 eid = f"{asset_id}-{o.operator}-e{k:03d}"
                 if ds.has_episode(eid):
@@ -211,6 +212,19 @@ def record_dataset(
         _run(ds, tasks, summary, o.workers, o.keep_failed, progress)
     summary.wall_seconds = time.perf_counter() - start
     return summary
+
+
+def video_input_attrs(source: str | os.PathLike | int) -> dict[str, str]:
+    """How an episode names its video input: the file's name and sha256, never its directory (a dataset is
+    shared without its maker's folder layout), or the camera index ("camera 0")."""
+    path = Path(str(source))
+    if not path.is_file():
+        return {"input": f"camera {source}"}
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return {"input": path.name, "input_sha256": digest.hexdigest()}
 
 
 def _mano_trajectory(trajectory: Trajectory) -> Trajectory:

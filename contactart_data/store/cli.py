@@ -78,6 +78,7 @@ def info_cmd(path: str, at: str | None, as_json: bool) -> None:
     table.add_row("splits", f"train/val/test instances: {splits or '-'} ({rule})")
     hand = info["hand_model"]
     table.add_row("hand model", f"{hand['name']} ({hand['sha256'][:12]})" if hand else "-")
+    table.add_row("size of this version", _size(info["version_bytes"]) + " (its arrays' chunks and metadata)")
     table.add_row("size on disk", _size(info["size_bytes"]) + " (all versions)")
     tags = ", ".join(f"{k}={v[:8]}" for k, v in info["tags"].items())
     table.add_row("versions", f"{info['snapshots']} snapshots; tags: {tags or '-'}")
@@ -87,13 +88,18 @@ def info_cmd(path: str, at: str | None, as_json: bool) -> None:
 @click.command("validate")
 @click.argument("path", type=click.Path())
 @_at
-def validate_cmd(path: str, at: str | None) -> None:
+@click.option("--deep", is_flag=True, help="Also read every chunk and verify its checksum (reads the whole version).")
+def validate_cmd(path: str, at: str | None, deep: bool) -> None:
     """Check a dataset against the schemas; exit code 2 names the first offending array or attribute.
+
+    With --deep, every chunk of the version is read and its CRC32C checked; each bad chunk is reported as
+    `episode / array / chunk index: checksum mismatch` (or `does not decode`) with the snapshot that last
+    wrote it, and the exit code is 2.
 
     \b
     Examples:
       contactart validate data/demo
-      contactart validate data/demo --at v1
+      contactart validate data/demo --at v1 --deep
     """
     found = problems(path, at=at)
     if found:
@@ -102,7 +108,54 @@ def validate_cmd(path: str, at: str | None) -> None:
         more = f" (and {len(found) - 1} more)" if len(found) > 1 else ""
         raise click.exceptions.Exit(_fail(f"invalid dataset {path}: {found[0]}{more}"))
     ds = Dataset.open(path, at=at)
+    if deep:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        from contactart_data.store.integrity import deep_check
+
+        columns = [TextColumn("[bold]validate --deep"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
+        with Progress(*columns, transient=True) as bar:
+            task = bar.add_task("arrays", total=None)
+            report = deep_check(path, at=at, progress=lambda done, total: bar.update(task, completed=done,
+                                                                                     total=total))
+        if report.bad:
+            for bad in report.bad[1:10]:
+                click.echo(f"  also: {bad}", err=True)
+            more = f" (and {len(report.bad) - 1} more)" if len(report.bad) > 1 else ""
+            raise click.exceptions.Exit(_fail(f"damaged dataset {path}: {report.bad[0]}{more}"))
+        unverified = (f"; {report.without_checksum} arrays written before checksums were decoded, not verified"
+                      if report.without_checksum else "")
+        click.echo(f"ok: {path} @ {ds.ref} ({ds.snapshot_id}) follows schema_version {ds.attrs['schema_version']}; "
+                   f"{report.chunks} chunks of {report.arrays} arrays read, checksums match{unverified}")
+        return
     click.echo(f"ok: {path} @ {ds.ref} ({ds.snapshot_id}) follows schema_version {ds.attrs['schema_version']}")
+
+
+@click.command("gc")
+@click.argument("path", type=click.Path())
+@click.option("--dry-run", is_flag=True, help="Report what would be removed; remove nothing.")
+@click.option("--expire-older-than", "days", type=float, default=None, metavar="DAYS",
+              help="First expire snapshots older than DAYS (their history; tagged versions and branch tips stay).")
+def gc_cmd(path: str, dry_run: bool, days: float | None) -> None:
+    """Remove chunks, manifests and snapshots that no branch, tag or snapshot reaches, and report the bytes freed.
+
+    What is unreachable: the writes of a run killed before its commit, of a commit that failed (a full disk),
+    and, with --expire-older-than, the history of expired snapshots. Every version you can `--at` stays,
+    unless you expire it. Refused while a writer has a batch open.
+
+    \b
+    Examples:
+      contactart gc data/demo --dry-run
+      contactart gc data/demo
+      contactart gc data/demo --expire-older-than 30
+    """
+    from contactart_data.store.integrity import collect_garbage
+
+    report = collect_garbage(path, dry_run=dry_run, expire_older_than_days=days)
+    verb = "would free" if dry_run else "freed"
+    expired = f"; expired {report.snapshots_expired} snapshots" if days is not None and not dry_run else ""
+    click.echo(f"{verb} {_size(report.bytes_deleted)} ({report.bytes_deleted} bytes): {report.chunks_deleted} chunks, "
+               f"{report.manifests_deleted} manifests, {report.snapshots_deleted} snapshots{expired}")
 
 
 def _fail(message: str) -> int:
@@ -150,4 +203,4 @@ def tag_cmd(path: str, name: str, message: str | None, at: str | None) -> None:
     click.echo(f"tagged {snapshot} as {name}" + (f": {message}" if message else ""))
 
 
-commands = [init_cmd, info_cmd, validate_cmd, log_cmd, tag_cmd]
+commands = [init_cmd, info_cmd, validate_cmd, gc_cmd, log_cmd, tag_cmd]

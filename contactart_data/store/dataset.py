@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import fnmatch
 import hashlib
 import io
+import itertools
 import json
 import os
 import re
@@ -19,11 +21,12 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+import google_crc32c
 import icechunk
 import numcodecs.blosc
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec
+from zarr.codecs import BloscCodec, Crc32cCodec
 
 from contactart_data._version import __version__
 from contactart_data.conventions.categories import CATEGORIES, check_category
@@ -122,6 +125,13 @@ def compressor(dtype: Any) -> BloscCodec:
     return BloscCodec(cname="zstd", clevel=BLOSC_LEVEL, shuffle=blosc_shuffle(dtype))  # typesize: from the array
 
 
+def compressors(dtype: Any) -> list:
+    """The bytes-to-bytes codecs of every stored array: Blosc (`compressor`), then a CRC32C checksum of the
+    compressed chunk (zarr v3's `crc32c` codec), so flipped bytes at rest fail a read instead of decoding to other
+    values. In a sharded array they apply per inner chunk (one frame); the shard index has its own CRC32C."""
+    return [compressor(dtype), Crc32cCodec()]
+
+
 def _is_image(shape: tuple[int, ...]) -> bool:
     return len(shape) >= _IMAGE_NDIM and shape[0] > 0 and int(np.prod(shape[1:])) >= 4096
 
@@ -161,6 +171,59 @@ class Version:
     tags: tuple[str, ...]
 
 
+WRITERS_LOCK = ".contactart-writers.lock"
+# Free space a write needs at least (check_free_space): a rendered view of 24 frames at 320x240 stores ~2 MB,
+# one at 640x480 with 143 frames and stereo ~50 MB; commits add manifests and a snapshot.
+MIN_FREE_BYTES = 16 * 2**20
+_STORAGE_ERRNOS = {
+    errno.ENOSPC: "no space left on the device",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "operation not permitted",
+    errno.EROFS: "read-only file system",
+}
+
+
+def storage_failure(exc: BaseException) -> str | None:
+    """What went wrong, when `exc` is the file system refusing a write (full, quota, permissions, read-only):
+    an OSError with that errno, or an IcechunkError whose message carries it ('... (os error 28)')."""
+    if isinstance(exc, OSError) and exc.errno in _STORAGE_ERRNOS:
+        where = f" ({exc.filename})" if exc.filename else ""
+        return _STORAGE_ERRNOS[exc.errno] + where
+    if isinstance(exc, icechunk.IcechunkError):
+        match = re.search(r"os error (\d+)", str(exc))
+        if match and int(match.group(1)) in _STORAGE_ERRNOS:
+            return _STORAGE_ERRNOS[int(match.group(1))]
+    return None
+
+
+def _disk_bytes(path: Path) -> int:
+    """Bytes of the files under `path` (the store folder)."""
+    total = 0
+    for root, _dirs, files in os.walk(path):
+        for f in files:
+            try:
+                total += os.stat(os.path.join(root, f)).st_size
+            except OSError:
+                pass
+    return total
+
+
+@contextlib.contextmanager
+def writers_lock(path: Path, exclusive: bool) -> Iterator[None]:
+    """Shared by every open write batch; exclusive for garbage collection, which then refuses at once (StoreError)
+    rather than wait while a batch is open."""
+    with open(Path(path) / WRITERS_LOCK, "a+") as fh:
+        try:
+            fcntl.flock(fh, (fcntl.LOCK_EX | fcntl.LOCK_NB) if exclusive else fcntl.LOCK_SH)
+        except BlockingIOError:
+            raise StoreError(f"{path}: a writer has a batch open; run gc when it has finished") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 class _CommitLock:
     """Serialises commits: icechunk's local file system storage is not safe for concurrent commits."""
 
@@ -194,14 +257,77 @@ def _first_line(exc: BaseException) -> str:
     return text[0] if text else type(exc).__name__
 
 
+# What zarr and icechunk raise on bytes that fail: zarr's crc32c codec a ValueError ("Stored and computed checksum
+# do not match"), Blosc a RuntimeError ("error during blosc decompression"), icechunk an IcechunkError (a missing
+# or unreadable chunk file).
+_DECODE_ERRORS = (ValueError, RuntimeError, TypeError, OSError, icechunk.IcechunkError)
+
+
+def chunk_failure(exc: BaseException) -> str:
+    """'checksum mismatch' or 'does not decode (...)' for an exception of a chunk read."""
+    text = _first_line(exc)
+    return "checksum mismatch" if "checksum" in text.lower() else f"does not decode ({text})"
+
+
+def bad_chunks(arr: zarr.Array, selection: Any = Ellipsis) -> list[tuple[tuple[int, ...], str]]:
+    """(chunk index, failure) of every chunk of `arr` under `selection` (a basic selection: ints, slices,
+    Ellipsis) that fails to read, found by reading them one at a time."""
+    grid = [range(-(-s // c)) for s, c in zip(arr.shape, arr.chunks, strict=True)]
+    if selection is not Ellipsis:
+        sel = selection if isinstance(selection, tuple) else (selection,)
+        for axis, item in enumerate(sel[: len(grid)]):
+            c, n = arr.chunks[axis], arr.shape[axis]
+            if isinstance(item, int | np.integer):
+                i = int(item) % n if n else 0
+                grid[axis] = range(i // c, i // c + 1)
+            elif isinstance(item, slice):
+                lo, hi, _ = item.indices(n)
+                grid[axis] = range(lo // c, -(-hi // c)) if hi > lo else range(0)
+    found = []
+    for idx in itertools.product(*grid):
+        region = tuple(slice(i * c, min((i + 1) * c, n)) for i, c, n in zip(idx, arr.chunks, arr.shape, strict=True))
+        try:
+            arr[region]  # zarr's block selection works in shards; a region of one chunk reads that chunk alone
+        except _DECODE_ERRORS as exc:
+            found.append((tuple(int(i) for i in idx), chunk_failure(exc)))
+    return found
+
+
+def _bad_chunk_message(arr: zarr.Array, selection: Any, exc: BaseException, where: str) -> str:
+    try:
+        bad = bad_chunks(arr, selection)
+    except Exception:  # locating is best effort: the first error still names the array
+        bad = []
+    if not bad:
+        return f"{where}: {chunk_failure(exc)}"
+    (idx, failure), more = bad[0], f" (and {len(bad) - 1} more chunks)" if len(bad) > 1 else ""
+    return f"{where}: chunk {idx}: {failure}{more}"
+
+
+class LazyArray:
+    """An episode's array that reads on indexing (`EpisodeReader.lazy`): `a[t]` is `reader.read(name, t)`."""
+
+    def __init__(self, reader: EpisodeReader, name: str):
+        self._reader, self.name = reader, name
+        arr = reader.array(name)
+        self.shape, self.dtype = arr.shape, arr.dtype
+
+    def __getitem__(self, selection: Any) -> np.ndarray:
+        return self._reader.read(self.name, selection)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+
 class EpisodeReader:
     """Read access to one stored episode: attributes, arrays (cached handles), views and label sets.
 
     Array names are paths inside the episode: 'sim/qpos', 'views/0/rgb', 'labels/<set>/contact'."""
 
-    def __init__(self, group: zarr.Group, episode_id: str):
+    def __init__(self, group: zarr.Group, episode_id: str, dataset: str = ""):
         self._group = group
         self.episode_id = episode_id
+        self.dataset = dataset  # the dataset's path, for messages
         self.attrs = dict(group.attrs)
         self._arrays: dict[str, zarr.Array] = {}
 
@@ -218,7 +344,21 @@ class EpisodeReader:
         return self._arrays[name]
 
     def __getitem__(self, name: str) -> np.ndarray:
-        return self.array(name)[...]
+        return self.read(name)
+
+    def lazy(self, name: str) -> LazyArray:
+        """The array at `name`, read on indexing through `read` (decode and checksum failures are one line)."""
+        return LazyArray(self, name)
+
+    def read(self, name: str, selection: Any = Ellipsis) -> np.ndarray:
+        """`array(name)[selection]`, with a chunk that fails its checksum or does not decode turned into a
+        one-line StoreError naming the dataset, episode, array and chunk (every stage reads arrays this way)."""
+        arr = self.array(name)
+        try:
+            return arr[selection]
+        except _DECODE_ERRORS as exc:
+            raise StoreError(_bad_chunk_message(arr, selection, exc, f"{self.dataset + ': ' if self.dataset else ''}"
+                                                f"episode {self.episode_id}: array {name}")) from None
 
     def read_arrays(self, names: list[str] | tuple[str, ...]) -> dict[str, np.ndarray]:
         """Several whole arrays at once: {name: values}, equal to `self[name]` for each.
@@ -227,7 +367,7 @@ class EpisodeReader:
         for all of them (metadata documents, then chunks) and decoded with numcodecs; any other layout goes
         through zarr. A label set of 17 arrays reads in ~5 ms instead of ~50 ms one array at a time
         (benchmarks/loader_bench.py)."""
-        return _read_whole(self._group, self.episode_id, tuple(names))
+        return _read_whole(self._group, self.episode_id, tuple(names), self.dataset)
 
     def has_array(self, name: str) -> bool:
         """Whether the episode has an array at `name`."""
@@ -274,9 +414,9 @@ class EpisodeReader:
         return sorted(self._subgroup("labels", labelset).array_keys())
 
 
-def _single_chunk(meta: dict[str, Any]) -> tuple[np.dtype, tuple[int, ...], tuple[int, ...], str] | None:
-    """(dtype, shape, chunk shape, chunk key) of an array stored as one little-endian Blosc chunk with the
-    default chunk-key encoding, else None (read it through zarr)."""
+def _single_chunk(meta: dict[str, Any]) -> tuple[np.dtype, tuple[int, ...], tuple[int, ...], str, bool] | None:
+    """(dtype, shape, chunk shape, chunk key, has CRC32C) of an array stored as one little-endian Blosc chunk
+    (optionally followed by the crc32c codec) with the default chunk-key encoding, else None (read through zarr)."""
     try:
         shape = tuple(int(x) for x in meta["shape"])
         grid = meta["chunk_grid"]
@@ -288,16 +428,17 @@ def _single_chunk(meta: dict[str, Any]) -> tuple[np.dtype, tuple[int, ...], tupl
         return None
     if (meta.get("zarr_format") != 3 or meta.get("node_type") != "array" or grid.get("name") != "regular"
             or not shape or len(chunks) != len(shape) or any(s == 0 or s > c for s, c in zip(shape, chunks, strict=True))
-            or len(codecs) != 2 or codecs[0].get("name") != "bytes"
+            or len(codecs) not in (2, 3) or codecs[0].get("name") != "bytes"
+            or (len(codecs) == 3 and codecs[2].get("name") != "crc32c")
             or codecs[0].get("configuration", {}).get("endian", "little") != "little"
             or codecs[1].get("name") != "blosc" or keys.get("name") != "default"
             or keys.get("configuration", {}).get("separator", "/") != "/" or dtype.kind not in "biuf"
             or meta.get("storage_transformers")):
         return None
-    return dtype, shape, chunks, "c/" + "/".join("0" * len(shape))
+    return dtype, shape, chunks, "c/" + "/".join("0" * len(shape)), len(codecs) == 3
 
 
-def _read_whole(group: zarr.Group, episode_id: str, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+def _read_whole(group: zarr.Group, episode_id: str, names: tuple[str, ...], dataset: str = "") -> dict[str, np.ndarray]:
     """EpisodeReader.read_arrays: metadata of all arrays in one request, single-chunk arrays' chunks in a
     second, Blosc-decoded here; the rest (and missing chunks: fill values) through zarr."""
     from zarr.core.buffer import default_buffer_prototype
@@ -309,7 +450,7 @@ def _read_whole(group: zarr.Group, episode_id: str, names: tuple[str, ...]) -> d
     try:
         docs = sync(store.get_partial_values(proto, [(f"{p}/zarr.json", None) for p in paths]))
     except TypeError:  # icechunk fails on an absent key instead of returning None: find which, one by one
-        reader = EpisodeReader(group, episode_id)
+        reader = EpisodeReader(group, episode_id, dataset)
         return {n: reader[n] for n in names}
     out: dict[str, np.ndarray] = {}
     fast: list[tuple[str, str, tuple]] = []
@@ -318,19 +459,25 @@ def _read_whole(group: zarr.Group, episode_id: str, names: tuple[str, ...]) -> d
             raise MissingArrayError(f"episode {episode_id} has no array {name}")
         layout = _single_chunk(json.loads(doc.to_bytes()))
         if layout is None:
-            out[name] = EpisodeReader(group, episode_id)[name]
+            out[name] = EpisodeReader(group, episode_id, dataset)[name]
         else:
             fast.append((name, f"{path}/{layout[3]}", layout))
     blobs = sync(store.get_partial_values(proto, [(key, None) for _, key, _ in fast])) if fast else []
-    for (name, _, (dtype, shape, chunks, _)), blob in zip(fast, blobs, strict=True):
+    for (name, _, (dtype, shape, chunks, _, crc)), blob in zip(fast, blobs, strict=True):
         if blob is None:  # never written: zarr knows the fill value
-            out[name] = EpisodeReader(group, episode_id)[name]
+            out[name] = EpisodeReader(group, episode_id, dataset)[name]
             continue
+        where = f"{dataset + ': ' if dataset else ''}episode {episode_id}: array {name}: chunk {(0,) * len(shape)}"
+        raw = blob.to_bytes()
+        if crc:
+            raw, stored = raw[:-4], raw[-4:]
+            if google_crc32c.value(raw).to_bytes(4, "little") != stored:
+                raise StoreError(f"{where}: checksum mismatch")
         try:
             values = np.empty(chunks, dtype)
-            numcodecs.blosc.decompress(blob.to_bytes(), values)  # a size mismatch raises: corrupt bytes
+            numcodecs.blosc.decompress(raw, values)  # a size mismatch raises: corrupt bytes
         except (RuntimeError, ValueError, TypeError) as exc:
-            raise StoreError(f"episode {episode_id}: array {name} has a corrupt chunk ({_first_line(exc)})") from exc
+            raise StoreError(f"{where}: does not decode ({_first_line(exc)})") from exc
         out[name] = values[tuple(slice(0, n) for n in shape)]
     return {n: out[n] for n in names}
 
@@ -341,6 +488,7 @@ class Dataset:
     def __init__(
         self, path: Path, repo: icechunk.Repository, session: icechunk.Session, ref: str, check: bool = True
     ):
+        self._largest_write = 0  # bytes, the largest write of this process (check_free_space)
         self.path = path
         self._repo = repo
         self._session = session
@@ -469,16 +617,17 @@ class Dataset:
         return sorted(chosen)
 
     def has_episode(self, episode_id: str) -> bool:
-        """Whether the episode exists at this version."""
-        return episode_id in self.root["episodes"]
+        """Whether the episode exists at this version (an id that is not a valid name never does)."""
+        return isinstance(episode_id, str) and bool(_NAME.match(episode_id)) and episode_id in self.root["episodes"]
 
     def episode(self, episode_id: str) -> EpisodeReader:
         """Read access to one episode."""
+        _check_name("episode", episode_id)  # zarr would raise its own ValueError on '..' or '/'
         try:
             group = self.root[f"episodes/{episode_id}"]
         except KeyError:
             raise StoreError(f"no episode {episode_id!r} in {self.path} at {self.ref}") from None
-        return EpisodeReader(group, episode_id)
+        return EpisodeReader(group, episode_id, str(self.path))
 
     def episodes(self) -> Iterator[EpisodeReader]:
         """Iterate over all episodes at this version."""
@@ -537,6 +686,12 @@ class Dataset:
         """Bytes on disk of the whole repository, all versions included."""
         return sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
 
+    def version_bytes(self) -> int:
+        """Bytes of what this version references: every array's stored chunks and metadata document (a chunk
+        shared with other versions counts here too; icechunk's manifests and snapshots do not)."""
+        return sum(int(node.nbytes_stored()) for _, node in self.root.members(max_depth=None)
+                   if isinstance(node, zarr.Array))
+
     def info(self) -> dict[str, Any]:
         """A summary: categories, episodes, frames, views, QA, split counts, size and versions."""
         per_category: dict[str, int] = {}
@@ -565,6 +720,7 @@ class Dataset:
             "hand_model": self.hand_model,
             **_split_summary(self),
             "size_bytes": self.size_bytes(),
+            "version_bytes": self.version_bytes(),
             "tags": self.tags(),
             "snapshots": len(self.log()),
         }
@@ -615,14 +771,42 @@ class Dataset:
 
     @contextlib.contextmanager
     def write(self, message: str) -> Iterator[WriteBatch]:
-        """Open a batch; everything added in the `with` block becomes visible in one commit, or not at all."""
-        batch = WriteBatch(self, self._repo.writable_session(BRANCH))
-        try:
-            yield batch
-        except BaseException:
-            batch.session.discard_changes()
-            raise
-        batch.commit(message)
+        """Open a batch; everything added in the `with` block becomes visible in one commit, or not at all.
+
+        The batch holds the writers' lock shared while it is open: `gc` takes it exclusively, so it never
+        deletes the not-yet-committed chunks of a batch in progress (store/integrity.py)."""
+        self.check_free_space()
+        before = _disk_bytes(self.path)
+        with writers_lock(self.path, exclusive=False):
+            batch = WriteBatch(self, self._repo.writable_session(BRANCH))
+            try:
+                yield batch
+                batch.commit(message)
+            except BaseException as exc:
+                batch.session.discard_changes()
+                why = storage_failure(exc)
+                if why:
+                    raise StoreError(
+                        f"writing {self.path} failed: {why}; everything committed is intact (re-run to resume; "
+                        f"`contactart gc {self.path}` frees what the failed write left)") from None
+                raise
+        # The next write is expected to be about as large as the largest so far (an episode, a view, a label
+        # set), with a margin: check_free_space refuses to start one that would not fit.
+        self._largest_write = max(self._largest_write, int(1.5 * (_disk_bytes(self.path) - before)))
+
+    def check_free_space(self, need: int | None = None) -> None:
+        """StoreError when the file system of the store has less than `need` bytes free (default: the estimate
+        of the next write, 1.5 x the largest write of this process so far, at least MIN_FREE_BYTES), so a stage
+        stops before an episode instead of failing in the middle of writing it."""
+        floor = MIN_FREE_BYTES
+        if os.environ.get("CONTACTART_MIN_FREE_MB"):  # a smaller (or larger) floor, e.g. for a small disk
+            floor = int(float(os.environ["CONTACTART_MIN_FREE_MB"]) * 2**20)
+        need = max(floor, self._largest_write) if need is None else int(need)
+        free = shutil.disk_usage(self.path).free
+        if free < need:
+            raise StoreError(
+                f"not enough free space for the next write to {self.path}: {free / 2**20:.1f} MiB free, about "
+                f"{need / 2**20:.1f} MiB needed; stopped before writing, everything committed is intact")
 
 
 def _split_summary(ds: Dataset) -> dict[str, Any]:
@@ -709,7 +893,7 @@ class WriteBatch:
         group = self.root.create_group(f"assets/{asset_id}")
         arr = np.frombuffer(blob, dtype=np.uint8)
         group.create_array("bundle", shape=arr.shape, dtype=arr.dtype, chunks=(max(1, arr.size),),
-                           compressors=[compressor(arr.dtype)], fill_value=0)[...] = arr
+                           compressors=compressors(arr.dtype), fill_value=0)[...] = arr
         group.attrs.update({"meta": meta, "sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob)})
         self.new_assets[asset_id] = meta["category"]  # its split is assigned at commit (`_assign_splits`)
         return True
@@ -843,7 +1027,7 @@ def _write_arrays(
             dtype=arr.dtype,
             chunks=chunks,
             shards=shards,
-            compressors=[compressor(arr.dtype)],
+            compressors=compressors(arr.dtype),
             fill_value=0,
             # Skips zarr's per-chunk "all fill value?" scan: a third of the write CPU of a rendered view
             # (7.6 instead of 12 ms per 640x480 frame-view). All-zero chunks are then stored, compressed to bytes.

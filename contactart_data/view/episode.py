@@ -87,7 +87,7 @@ def log_episode(
         labels = f"labels/{labelset}"
         sample_points = ep[f"{labels}/sample_points"].astype(np.float64)
         sample_links = ep[f"{labels}/sample_links"]
-        distance = ep.array(f"{labels}/distance")
+        distance = ep.lazy(f"{labels}/distance")
         threshold = float(ep.label_attrs(labelset)["threshold"])
     from contactart_data.contact import posed_samples
     from contactart_data.hand import load_hand_model_for, posed_vertices
@@ -151,7 +151,7 @@ def _log_cameras(ep, views: list[str], rec: rr.RecordingStream) -> dict[str, dic
                 [(int(k), v.get("link") or v["kind"]) for k, v in label_map.items()]), static=True)
         names = ["rgb", "depth", "segmentation", "stereo_depth"]
         present = ep.view_arrays(view)
-        cams[view] = {n: ep.array(f"views/{view}/{n}") for n in names if n in present}
+        cams[view] = {n: ep.lazy(f"views/{view}/{n}") for n in names if n in present}
     return cams
 
 
