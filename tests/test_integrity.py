@@ -270,3 +270,18 @@ def test_errors_of_the_libraries_underneath_are_one_line(small_dataset, tmp_path
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), (name, proc.stderr[-1500:])
     assert "'../x'" in bad_id.stderr
+
+
+def test_video_input_is_stored_as_name_and_hash(tmp_path):
+    """An episode names its video input by file name and sha256, never by the folder it was in."""
+    import hashlib
+
+    from contactart_data.record.stage import video_input_attrs
+
+    clip = tmp_path / "private" / "home" / "clip.mp4"
+    clip.parent.mkdir(parents=True)
+    clip.write_bytes(b"\x00\x01video" * 1000)
+    attrs = video_input_attrs(clip)
+    assert attrs == {"input": "clip.mp4", "input_sha256": hashlib.sha256(clip.read_bytes()).hexdigest()}
+    assert str(tmp_path) not in repr(attrs)
+    assert video_input_attrs(0) == {"input": "camera 0"}

@@ -12,6 +12,9 @@ No licensed data is used: every number below is a hand-anatomy estimate written 
 from __future__ import annotations
 
 import functools
+import json
+import os
+from pathlib import Path
 
 import numpy as np
 import scipy.optimize
@@ -447,8 +450,50 @@ def _build_arrays() -> tuple[dict[str, np.ndarray], np.ndarray, dict]:
     return arrays, np.array(tip_ids), extras
 
 
+def _disk_cache() -> Path | None:
+    """Where the generated arrays are kept between processes: $CONTACTART_CACHE/hand or ~/.cache/contactart/hand,
+    under a name that hashes the generator's sources and the numpy and scipy versions (a change to either makes a
+    new file, so a stale cache is never read). None when no cache folder can be made."""
+    import hashlib
+    import importlib.metadata
+
+    from contactart_data.conventions import keypoints
+    from contactart_data.hand import limits, model, rotations
+
+    h = hashlib.sha256()
+    for module in (__import__(__name__, fromlist=["_"]), keypoints, limits, model, rotations):
+        h.update(Path(module.__file__).read_bytes())
+    for dist in ("numpy", "scipy"):
+        h.update(importlib.metadata.version(dist).encode())
+    root = Path(os.environ.get("CONTACTART_CACHE", Path.home() / ".cache" / "contactart")) / "hand"
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    return root / f"standin-{h.hexdigest()[:16]}.npz"
+
+
 @functools.lru_cache(maxsize=1)
 def standin_hand_model() -> HandModel:
-    """The stand-in right hand (generated on first use in about a second, then cached in this process)."""
+    """The stand-in right hand: generated on first use (~3 s on one idle core; ~70 s on a starved one), then
+    kept in this process and on disk (`_disk_cache`), so every DataLoader worker and CLI call does not build it
+    again. The cached arrays are the generated ones byte for byte (npz); an unreadable cache file is rebuilt."""
+    cache = _disk_cache()
+    if cache is not None and cache.is_file():
+        try:
+            with np.load(cache, allow_pickle=False) as z:
+                arrays = {k[2:]: z[k] for k in z.files if k.startswith("a_")}
+                extras = json.loads(str(z["extras"]))
+                return model_from_arrays(arrays, "standin", "right", z["tip_ids"], "stand-in hand", extras)
+        except (OSError, ValueError, KeyError):
+            pass  # damaged or partial: build it again below
     arrays, tip_ids, extras = _build_arrays()
+    if cache is not None:
+        tmp = cache.with_name(f"{cache.stem}.{os.getpid()}.tmp.npz")
+        try:
+            np.savez(tmp, tip_ids=tip_ids, extras=np.array(json.dumps(extras)),
+                     **{f"a_{k}": v for k, v in arrays.items()})
+            os.replace(tmp, cache)
+        except OSError:
+            tmp.unlink(missing_ok=True)
     return model_from_arrays(arrays, "standin", "right", tip_ids, "stand-in hand", extras)

@@ -197,16 +197,11 @@ def storage_failure(exc: BaseException) -> str | None:
     return None
 
 
-def _disk_bytes(path: Path) -> int:
-    """Bytes of the files under `path` (the store folder)."""
-    total = 0
-    for root, _dirs, files in os.walk(path):
-        for f in files:
-            try:
-                total += os.stat(os.path.join(root, f)).st_size
-            except OSError:
-                pass
-    return total
+def _disk_used(path: Path) -> int:
+    """Bytes used on the file system holding `path` (one statvfs call: walking a large store per write would
+    cost ~1 s at 50k files). The delta over a write also counts other processes' writes to that file system
+    meanwhile, which only makes the free-space estimate more cautious."""
+    return shutil.disk_usage(path).used
 
 
 @contextlib.contextmanager
@@ -776,7 +771,7 @@ class Dataset:
         The batch holds the writers' lock shared while it is open: `gc` takes it exclusively, so it never
         deletes the not-yet-committed chunks of a batch in progress (store/integrity.py)."""
         self.check_free_space()
-        before = _disk_bytes(self.path)
+        before = _disk_used(self.path)
         with writers_lock(self.path, exclusive=False):
             batch = WriteBatch(self, self._repo.writable_session(BRANCH))
             try:
@@ -792,7 +787,7 @@ class Dataset:
                 raise
         # The next write is expected to be about as large as the largest so far (an episode, a view, a label
         # set), with a margin: check_free_space refuses to start one that would not fit.
-        self._largest_write = max(self._largest_write, int(1.5 * (_disk_bytes(self.path) - before)))
+        self._largest_write = max(self._largest_write, int(1.5 * max(0, _disk_used(self.path) - before)))
 
     def check_free_space(self, need: int | None = None) -> None:
         """StoreError when the file system of the store has less than `need` bytes free (default: the estimate
