@@ -56,8 +56,30 @@ fi
 PIP="$VENV/bin/python -m pip"
 stamp="$VENV/.contactart-setup"
 want="$(cat pyproject.toml .ci/setup.sh | sha256sum | cut -c1-16) $EXTRAS"
+
+# MediaPipe's hand model (the video extra), built once from the mediapipe 0.10.21 wheel (Apache-2.0 tflite
+# files) into the cache (contactart_data/record/mediapipe_models.py: $CONTACTART_CACHE/mediapipe, else
+# ~/.cache/contactart/mediapipe). It lives outside $VENV, so a current stamp does not mean it is there.
+wants_hand_model() { case ",$EXTRAS," in *,video,*) return 0 ;; *) return 1 ;; esac; }
+hand_model_cached() {
+    local task
+    task=$($VENV/bin/python -c "from contactart_data.record.mediapipe_models import TASK_NAME, model_cache_dir
+print(model_cache_dir() / TASK_NAME)" 2>/dev/null) || return 1
+    [ -f "$task" ]
+}
+build_hand_model() {
+    local task
+    task=$($VENV/bin/python -m contactart_data.record.mediapipe_models)  # fails the set-up when it fails
+    log "hand landmarker model: $task"
+}
+
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x "$VENV/bin/contactart" ]; then
-    log "environment up to date ($VENV)"
+    if wants_hand_model && ! hand_model_cached; then
+        log "environment up to date ($VENV), but the hand landmarker model is not in its cache"
+        build_hand_model
+    else
+        log "environment up to date ($VENV)"
+    fi
     exit 0
 fi
 
@@ -110,9 +132,7 @@ case ",$EXTRAS," in
             fi
         fi ;;
 esac
-case ",$EXTRAS," in
-    *,video,*)
-        # MediaPipe's hand model, built once from the mediapipe 0.10.21 wheel (Apache-2.0 tflite files).
-        log "hand landmarker model: $($VENV/bin/python -m contactart_data.record.mediapipe_models)" ;;
-esac
+if wants_hand_model; then
+    build_hand_model
+fi
 echo "$want" > "$stamp"

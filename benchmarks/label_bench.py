@@ -1,11 +1,12 @@
 """Label benchmark: object-level contact map frames/s, next to a nearest-vertex-only baseline in the same run.
 
 Run: .venv/bin/python benchmarks/label_bench.py [--categories laptop,drawer] [--repeats 3]
+        [--pc-width 320 --pc-height 240 --pc-stereo-width 424 --pc-points 1024]
 Each category: one scripted episode recorded on procedural instance 0, labelled with --surface-samples auto.
 The baseline is a KD-tree query of the same posed samples against the hand's vertices (no triangles), the
 cheapest approximate distance; the ratio says what exact point-to-triangle distances cost on top of it.
-Point clouds: one laptop episode rendered with one 320x240 view (clean and D415 stereo depth), labelled with
-1024 points per frame-view; the baseline is the bare back-projection and sampling of the same depth images
+Point clouds: one laptop episode rendered with one 320x240 view (clean and D415 stereo depth, IR 424 wide),
+labelled with 1024 points per frame-view (the --pc-* options; smaller for a smoke run); the baseline is the bare back-projection and sampling of the same depth images
 (no crop, no labels, no GT), in the same run.
 """
 
@@ -38,6 +39,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--categories", default="laptop,drawer,safe,microwave,trashcan")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--pc-width", type=int, default=320, help="point clouds: the view's width")
+    parser.add_argument("--pc-height", type=int, default=240, help="point clouds: the view's height")
+    parser.add_argument("--pc-stereo-width", type=int, default=424, help="point clouds: the D415's IR width")
+    parser.add_argument("--pc-points", type=int, default=1024, help="point clouds: points per frame-view")
     args = parser.parse_args()
     model = load_hand_model()
     faces = np.asarray(model.f)
@@ -69,10 +74,12 @@ def main() -> None:
                 base.append(len(world) / (time.perf_counter() - t))
             e, b = statistics.median(exact), statistics.median(base)
             print(f"{category:10s} {count:8d} {len(world):6d} {e:15.1f} {b:17.1f} {e / b:6.2f}")
-        pointclouds(Path(tmp), model, args.repeats)
+        pointclouds(Path(tmp), model, args.repeats, (args.pc_width, args.pc_height), args.pc_stereo_width,
+                    args.pc_points)
 
 
-def pointclouds(tmp: Path, model, repeats: int) -> None:
+def pointclouds(tmp: Path, model, repeats: int, size: tuple[int, int] = (320, 240), stereo_width: int = 424,
+                points: int = 1024) -> None:
     """Point-cloud frame-views/s against bare back-projection of the same depth images."""
     from contactart_data.conventions.camera import backproject
     from contactart_data.label.stage import label_view
@@ -80,7 +87,8 @@ def pointclouds(tmp: Path, model, repeats: int) -> None:
 
     path = tmp / "pc"
     record_dataset(path, "laptop", RecordOptions(episodes_per_instance=1, fps=5.0, keep_failed=True), instances=[0], progress=False)
-    render_dataset(path, RenderOptions(views=1, width=320, height=240, stereo_width=424), progress=False)
+    render_dataset(path, RenderOptions(views=1, width=size[0], height=size[1], stereo_width=stereo_width),
+                   progress=False)
     ds = Dataset.open(path)
     eid = ds.episode_ids()[0]
     ep = ds.episode(eid)
@@ -90,7 +98,7 @@ def pointclouds(tmp: Path, model, repeats: int) -> None:
         lab, base = [], []
         for _ in range(repeats):
             t = time.perf_counter()
-            _, arrays = label_view(ds, eid, "0", kind, 1024, 0.005, model)
+            _, arrays = label_view(ds, eid, "0", kind, points, 0.005, model)
             lab.append(len(arrays["points"]) / (time.perf_counter() - t))
             rng = np.random.default_rng(0)
             t = time.perf_counter()
@@ -98,7 +106,7 @@ def pointclouds(tmp: Path, model, repeats: int) -> None:
             for f in range(depth.shape[0]):
                 img = depth[f]
                 pts = backproject(img, K)[img > 0]
-                pts[rng.choice(len(pts), 1024)]
+                pts[rng.choice(len(pts), points)]
             base.append(depth.shape[0] / (time.perf_counter() - t))
         a, b = statistics.median(lab), statistics.median(base)
         print(f"{'laptop':14s} {kind:>6s} {len(arrays['points']):6d} {a:14.1f} {b:17.1f} {a / b:6.2f}")

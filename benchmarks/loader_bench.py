@@ -66,9 +66,10 @@ def _label_sets(path: str, points: int, split: str) -> list[tuple[str, str]]:
 
 def _stored_chunks(arr) -> tuple[tuple, list[tuple[int, bytes]]]:
     """The stored objects of a zarr array chunked along axis 0 only: ((dtype, shape, chunk, inner chunks
-    per object), [(first frame, bytes)]), fetched through the array's own store."""
+    per object, checksum bytes per chunk), [(first frame, bytes)]), fetched through the array's own store.
+    Bytes + Blosc, optionally followed by a CRC32C checksum (its 4 trailing bytes are dropped, not checked)."""
     import numpy as np
-    from zarr.codecs import BloscCodec, BytesCodec, ShardingCodec
+    from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ShardingCodec
     from zarr.core.buffer import default_buffer_prototype
     from zarr.core.sync import sync
 
@@ -77,6 +78,8 @@ def _stored_chunks(arr) -> tuple[tuple, list[tuple[int, bytes]]]:
     inner = arr.chunks
     if isinstance(codecs[0], ShardingCodec):
         codecs = codecs[0].codecs
+    trailer = 4 if codecs and isinstance(codecs[-1], Crc32cCodec) else 0
+    codecs = codecs[:-1] if trailer else codecs
     if (len(codecs) != 2 or not isinstance(codecs[0], BytesCodec) or not isinstance(codecs[1], BloscCodec)
             or tuple(outer[1:]) != tuple(arr.shape[1:])):
         raise SystemExit(f"{arr.path}: layout not handled by the raw ceiling ({arr.metadata.codecs})")
@@ -86,7 +89,7 @@ def _stored_chunks(arr) -> tuple[tuple, list[tuple[int, bytes]]]:
     keys = [(f"{arr.path}/{arr.metadata.encode_chunk_key((s // outer[0],) + (0,) * (arr.ndim - 1))}", None)
             for s in starts]
     blobs = sync(arr.store_path.store.get_partial_values(default_buffer_prototype(), keys))
-    meta = (np.dtype(arr.dtype), tuple(arr.shape), tuple(inner), outer[0] // inner[0] if arr.shards else 0)
+    meta = (np.dtype(arr.dtype), tuple(arr.shape), tuple(inner), outer[0] // inner[0] if arr.shards else 0, trailer)
     return meta, [(s, b.to_bytes()) for s, b in zip(starts, blobs, strict=True)]
 
 
@@ -95,19 +98,20 @@ def _decode(meta: tuple, objects: list[tuple[int, bytes]]):
     import numcodecs.blosc
     import numpy as np
 
-    dtype, shape, chunk, per_shard = meta
+    dtype, shape, chunk, per_shard, trailer = meta
     out = np.empty(shape, dtype)
     for start, blob in objects:
         if not per_shard:
-            out[start:start + chunk[0]] = np.frombuffer(numcodecs.blosc.decompress(blob), dtype).reshape(chunk)[
-                : shape[0] - start]
+            out[start:start + chunk[0]] = np.frombuffer(numcodecs.blosc.decompress(blob[:len(blob) - trailer]),
+                                                        dtype).reshape(chunk)[: shape[0] - start]
             continue
         index = np.frombuffer(blob, "<u8", count=2 * per_shard, offset=len(blob) - 16 * per_shard - 4)
         for i in range(per_shard):
             off, size = int(index[2 * i]), int(index[2 * i + 1])
             t = start + i * chunk[0]
             if t < shape[0] and off != 2**64 - 1:
-                out[t:t + chunk[0]] = np.frombuffer(numcodecs.blosc.decompress(blob[off:off + size]), dtype).reshape(chunk)
+                out[t:t + chunk[0]] = np.frombuffer(numcodecs.blosc.decompress(blob[off:off + size - trailer]),
+                                                    dtype).reshape(chunk)
     return out
 
 

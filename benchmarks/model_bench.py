@@ -1,10 +1,12 @@
 """Model speed: inference per frame at batch 1, and the training loop against a bare loop in the same run.
 
     .venv/bin/python benchmarks/model_bench.py [--store data/train5] [--category laptop] [--config
-        recipes/model/estimator.yaml] [--steps 40] [--repeats 3] [--threads 2]
+        recipes/model/estimator.yaml] [--steps 40] [--repeats 3] [--threads 2] [--inference 50] [--set KEY=VALUE ...]
 
 - **Inference**: `predict` (network + pose recovery + boxes, the config's recovery) on one cloud of the val
-  split at a time, median over 50 clouds after 5 warm-up calls.
+  split at a time, median over --inference clouds after 5 warm-up calls.
+- `--set` overrides a config entry as `contactart train --set` does (e.g. `data.train_split=all
+  data.points=256 train.batch_size=4` for a smoke run on a small store).
 - **Training loop vs bare loop**: `train_category` (batch assembly with the RotateUp augmentation, learning-rate
   schedule, loss, optimiser step, progress) timed between its step 5 and step 5 + --steps through its
   `on_step` hook, with eval and checkpoints outside the window; the **bare loop** runs the same network, loss
@@ -84,8 +86,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--inference", type=int, default=50, help="timed inference calls (after 5 warm-up calls)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                    help="override a config entry (repeatable), applied after --store and --threads")
     args = ap.parse_args()
-    config = load_config(args.config, [f"data.dataset={args.store}", f"train.threads={args.threads}"])
+    config = load_config(args.config, [f"data.dataset={args.store}", f"train.threads={args.threads}",
+                                       *args.overrides])
     torch.set_num_threads(args.threads)
     print(f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {platform.node()}, {args.threads} threads, "
           f"torch {torch.__version__}, {args.config} on {args.store} ({args.category})")
@@ -99,7 +105,7 @@ def main() -> None:
 
     box = mean_nocs_box(train)
     times = []
-    for i in range(WARM + 50):
+    for i in range(WARM + args.inference):
         x = val.tensors["points"][i % len(val): i % len(val) + 1]
         t0 = time.perf_counter()
         predict(net, x, box, config)

@@ -7,6 +7,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from prerequisites import missing
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("CONTACTART_SHARED", REPO.parent / "shared"))
@@ -43,17 +44,17 @@ def renderer():
 
 @pytest.fixture(scope="session")
 def partnet_dir() -> Path:
-    """The shared PartNet-Mobility objects, or a skip naming what is missing."""
+    """The shared PartNet-Mobility objects, or a skip naming what is missing (a failure under CI=true)."""
     if not PARTNET.is_dir():
-        pytest.skip(f"shared PartNet-Mobility data not found at {PARTNET} (needs ../shared beside the checkout)")
+        missing(f"shared PartNet-Mobility data not found at {PARTNET} (needs ../shared beside the checkout)")
     return PARTNET
 
 
 @pytest.fixture(scope="session")
 def hand_video() -> Path:
-    """The shared hand video, or a skip naming what is missing."""
+    """The shared hand video, or a skip naming what is missing (a failure under CI=true)."""
     if not HAND_VIDEO.is_file():
-        pytest.skip(f"shared hand video not found at {HAND_VIDEO} (needs ../shared beside the checkout)")
+        missing(f"shared hand video not found at {HAND_VIDEO} (needs ../shared beside the checkout)")
     return HAND_VIDEO
 
 

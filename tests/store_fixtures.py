@@ -1,8 +1,24 @@
-"""Helpers for tests that need a store in a state the store API refuses to make."""
+"""Helpers for tests on stores: a store in a state the store API refuses to make, and comparing two stores."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def assert_stores_identical(a: Path, b: Path, at: str | None = None, at_b: str | None = None) -> str:
+    """Every node, array (dtype, shape, bytes, layout) and attribute of store `a` at `at` equals store `b`'s at
+    `at_b` (default: `at`), by tools/compare_stores.py in its own process (no --ignore-attr: on one machine with
+    one code version nothing may differ). Returns its summary line."""
+    cmd = [sys.executable, str(REPO / "tools" / "compare_stores.py"), str(a), str(b)]
+    cmd += ["--at", at] if at else []
+    cmd += ["--at-b", at_b] if at_b else []
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, f"{a} and {b} differ:\n{res.stdout[-4000:]}{res.stderr[-2000:]}"
+    return res.stdout.strip().splitlines()[-1]
 
 
 def set_stored_hand_model(path: Path, identity: dict) -> None:

@@ -58,8 +58,10 @@ def test_fit_recovers_random_in_limit_poses(layer):
         f"\nfit: mean {errors.mean():.3f} mm, p95 {np.percentile(errors, 95):.3f} mm, worst {errors.max():.3f} mm, "
         f"{per_frame:.3f} s/frame on 1 thread"
     )
-    assert errors.mean() <= 5.0
-    assert errors.max() <= 10.0
+    # Measured 2026-12-15 (this VM, stand-in hand, 1 thread): mean 0.378 mm, p95 0.849 mm, worst 1.245 mm.
+    # Allowed: about 3x that (the fit is deterministic here; the margin is for other CPUs and torch builds).
+    assert errors.mean() <= 1.15
+    assert errors.max() <= 3.75
 
 
 def test_fit_sequence_warm_start_and_known_shape(layer):

@@ -72,7 +72,9 @@ def test_simhand_tracks_scripted_sequence_and_reads_back_exactly(hand):
         f"read-back vs links {max(readback + moving_readback) * 1e3:.5f} mm; "
         f"{steps / step_time:.0f} steps/s while moving (hand alone, 1/240 s steps)"
     )
-    assert np.mean(steady) < 0.005
+    # Measured 2026-12-15 (this VM): steady-state fingertip error mean 9.4e-7 m (0.00094 mm; worst key 2.4e-6 m).
+    # Allowed: about 3x the mean.
+    assert np.mean(steady) < 3e-6
     assert max(readback + moving_readback) < 0.001
 
 

@@ -76,13 +76,15 @@ def test_labels_agree_with_physics(recorded):
     assert set(summary.agreement) == set(INSTANCES)
     ds = Dataset.open(recorded)
     assert len({ds.episode(e).attrs["asset_id"] for e in ds.episode_ids()}) >= 14  # few instances failed QA 3x
+    without = []
     for eid in ds.episode_ids():
         ep = ds.episode(eid)
         assert ep.attrs["qa"]["passed"], eid
         agreement = ep.label_attrs(summary.labelset)["agreement"]
         assert agreement["physics_matched"] >= 0.95, (eid, agreement)
         assert ep.attrs["qa"]["physics_agreement"] == pytest.approx(agreement["physics_matched"], abs=1e-4), eid
-        assert 0.0 <= agreement["labelled_without_physics"] <= 1.0 and agreement["labelled_samples"] > 0, agreement
+        assert agreement["labelled_samples"] > 0, agreement
+        without.append(agreement["labelled_without_physics"])
     for eid in ds.episode_ids():
         ep = ds.episode(eid)
         labels = f"labels/{summary.labelset}"
@@ -97,6 +99,13 @@ def test_labels_agree_with_physics(recorded):
         assert contact.any(), eid  # scripted episodes touch their object
         assert np.bincount(ep[f"{labels}/sample_links"]).min() > 0  # every part got samples
     validate(recorded)
+    # The precision side (docs/labels.md): the share of labelled samples with no PhysX contact point within 1 cm.
+    # Never near 0 (a fingertip pad labels a patch around one or two PhysX points) but bounded. Measured here
+    # (2026-12-15): median 0.249, max 0.496 (docs/labels.md's 80 procedural episodes: max 0.56). Over-inclusive
+    # labels (a hand surface 5 mm too far out) keep every check above and fail this one.
+    print(f"labelled_without_physics: median {np.median(without):.3f}, max {np.max(without):.3f}, all "
+          f"{sorted(round(w, 3) for w in without)}")
+    assert np.median(without) <= 0.40 and np.max(without) <= 0.65, sorted(without)
 
 
 def test_relabel_is_deterministic_and_resumes(recorded, tmp_path):

@@ -274,7 +274,9 @@ def test_transforms_seeded_and_consistent(store):
     def err(s):
         out = layer(s["hand_pose"][None].double(), s["hand_shape"][None].double(), s["hand_trans"][None].double())
         return float((out.keypoints[0] - s["hand_joints"].double()).norm(dim=-1).max())
-    assert abs(err(a) - err(b)) < 1e-4 and err(a) < 0.02, (err(a), err(b))
+    print(f"MANO in the camera frame vs hand_joints: {err(a):.3g} m plain, {err(b):.3g} m rotated")
+    # Measured 2026-12-15: 7e-8 m plain, 1.0e-7 m rotated (float32 rounding of the stored values); allowed ~3x.
+    assert err(a) < 2.5e-7 and err(b) < 3e-7, (err(a), err(b))
     # Jitter and dropout keep shapes; dropout repeats kept points with their labels.
     d = _pc(store, transform=Compose([Jitter(), Dropout(0.5)]), seed=2)[i]
     _check_shapes(d, *_shape_pj(plain, i))

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from store_fixtures import assert_stores_identical
 
 from contactart_data.assets import generate_instance, load_asset_meta
 from contactart_data.errors import ContactArtError
@@ -149,6 +150,75 @@ def test_qa_flags_wrong_drawer(drawer, hand_model):
     assert qa.ACCIDENTAL_TOUCH in reasons
 
 
+def test_qa_flags_target_not_opened(hand_model, tmp_path):
+    """A planted failure: the scripted operator grasps the microwave door but pulls it to 8% of its range (it
+    swings on to ~15%), under the default QAConfig.min_opening (20%): target_not_opened, and only that. The
+    same episode with its sampled opening (60-90%) passes. (A laptop lid pulled to 8% swings on to 80%.)"""
+    from contactart_data.record import scripted
+
+    folder = generate_instance("microwave", 0, tmp_path)
+    meta = load_asset_meta(folder)
+    params = scripted.sample_params(meta, np.random.default_rng(0), folder)
+    short = record_episode(folder, meta, hand_model, 0,
+                           scripted_params=scripted.ScriptedParams(**{**params.__dict__, "opening": 0.08}))
+    opened = _opening(short)
+    print(f"planted short pull: opened {opened:.3f} of the range, reasons {short.reasons}")
+    assert opened < qa.QAConfig().min_opening
+    assert short.reasons == [qa.NOT_OPENED], short.reasons
+    assert short.attrs["qa"]["passed"] is False and short.attrs["qa"]["reasons"] == [qa.NOT_OPENED]
+    full = record_episode(folder, meta, hand_model, 0, scripted_params=params)
+    assert _opening(full) >= 0.5 and not full.reasons, (_opening(full), full.reasons)
+
+
+def _failing_first_tries(monkeypatch, failing: int) -> list[int]:
+    """Plant a QA failure: the first `failing` record_episode calls of the stage judge with a min_opening no
+    episode reaches (target_not_opened); later calls use the default QAConfig. Returns the seeds tried."""
+    import contactart_data.record.stage as stage
+
+    real, seeds = stage.record_episode, []
+
+    def record(*args, **kwargs):
+        seeds.append(args[3])
+        if len(seeds) <= failing:
+            kwargs["qa_config"] = qa.QAConfig(min_opening=1.5)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(stage, "record_episode", record)
+    return seeds
+
+
+def test_rejected_episodes_are_retried_then_dropped(tmp_path, monkeypatch):
+    """The default path (no keep_failed): an episode that fails QA is recorded again with the next seed, and the
+    first passing try is stored with its attempt number; one that fails every try is rejected: not stored, no
+    commit, its reasons counted; a re-run records it (rejected episodes are not skipped as done)."""
+    path = tmp_path / "ds"
+    seeds = _failing_first_tries(monkeypatch, failing=1)
+    first = record_dataset(path, "laptop", RecordOptions(episodes_per_instance=1), progress=False)
+    assert (first.written, first.passed, first.rejected, first.attempts) == (1, 1, 0, 2), first
+    assert first.reasons == {qa.NOT_OPENED: 1}
+    assert seeds == [seeds[0], seeds[0] + 1]  # the retry takes the next seed
+    ds = Dataset.open(path)
+    (eid,) = ds.episode_ids()
+    attrs = ds.episode(eid).attrs
+    assert attrs["attempt"] == 1 and attrs["seed"] == seeds[1] and attrs["qa"]["passed"], attrs["qa"]
+    assert attrs["qa"]["config"]["min_opening"] == qa.QAConfig().min_opening  # the passing try's own QA
+
+    before = ds.snapshot_id
+    seeds = _failing_first_tries(monkeypatch, failing=2)
+    opts = RecordOptions(episodes_per_instance=2, max_attempts=2)
+    second = record_dataset(path, "laptop", opts, progress=False)
+    assert (second.skipped, second.written, second.rejected, second.attempts) == (1, 0, 1, 2), second
+    assert second.reasons == {qa.NOT_OPENED: 2}
+    assert len(seeds) == 2 and seeds[1] == seeds[0] + 1
+    after = Dataset.open(path)
+    assert after.episode_ids() == [eid] and after.snapshot_id == before  # nothing of the rejected episode
+    validate(path)
+    monkeypatch.undo()
+    third = record_dataset(path, "laptop", opts, progress=False)
+    assert (third.skipped, third.written, third.attempts) == (1, 1, 1), third
+    assert len(Dataset.open(path).episode_ids()) == 2
+
+
 @pytest.mark.parametrize(
     "content, message",
     [
@@ -237,6 +307,10 @@ def test_kill_and_resume_matches_uninterrupted(tmp_path):
     a, b = Dataset.open(full), Dataset.open(part)
     assert a.episode_ids() == b.episode_ids()
     assert len(a.episode_ids()) == 4
-    for eid in a.episode_ids():
-        for name in ("sim/link_pose", "sim/hand_pose", "sim/contact_position"):
-            assert np.array_equal(a.episode(eid)[name], b.episode(eid)[name]), (eid, name)
+    # Recorded in three fresh processes (one uninterrupted, one killed, one resuming): every array of every episode
+    # (all 15 sim arrays), every attribute (QA, operator, software, ...), the assets and the root attributes
+    # are identical. Nothing is excluded: the attributes hold no timings or host names, only versions, which
+    # are the same here.
+    summary = assert_stores_identical(full, part)
+    print("record across processes:", summary)
+    assert int(summary.split()[0]) >= 4 * 15, summary  # 15 sim arrays per episode, and the asset bundles

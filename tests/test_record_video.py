@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from prerequisites import missing
 
 from contactart_data.errors import ContactArtError
 from contactart_data.record import mediapipe_models as mpm
@@ -36,11 +37,11 @@ def _one_line(exc: pytest.ExceptionInfo) -> str:
 
 @pytest.fixture(scope="module")
 def task_file() -> Path:
-    """The cached .task (built at set-up); a skip naming the set-up step when it is absent."""
+    """The cached .task (built at set-up); a skip naming the set-up step when it is absent (a failure under CI=true)."""
     try:
         return mpm.ensure_hand_landmarker_task(download=False)
     except mpm.MediaPipeModelError as exc:
-        pytest.skip(f"{exc} (set-up builds it)")
+        missing(f"{exc} (set-up builds it)")
 
 
 def _no_network(*args, **kwargs):

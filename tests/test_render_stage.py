@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import shutil
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
 from render_fixtures import episode_meshes, rasterize, write_asset_episode
+from store_fixtures import assert_stores_identical
 
 from contactart_data.conventions.camera import backproject
 from contactart_data.errors import ContactArtError
@@ -16,20 +19,26 @@ from contactart_data.render.stage import hand_vertices
 from contactart_data.store import Dataset
 
 OPTS = RenderOptions(views=2, width=320, height=240, stereo_width=424)
+REPO = Path(__file__).resolve().parents[1]
+EXE = str(REPO / ".venv" / "bin" / "contactart") if (REPO / ".venv/bin/contactart").exists() else "contactart"
 
 
 @pytest.fixture(scope="module")
 def stores(tmp_path_factory, renderer):
+    """Store a rendered once (OPTS) in this process, and two unrendered copies of it: b (later tests render it)
+    and unrendered (read-only: tests copy it). first_snapshot is a's snapshot after that render."""
     root = tmp_path_factory.mktemp("render")
     write_asset_episode(root / "a", root / "assets", category="drawer", seed=1, n_frames=3)
     shutil.copytree(root / "a", root / "b")
+    shutil.copytree(root / "a", root / "unrendered")
     first = render_dataset(root / "a", OPTS, progress=False)
-    return {"root": root, "a": root / "a", "b": root / "b", "first": first}
+    return {"root": root, "a": root / "a", "b": root / "b", "unrendered": root / "unrendered", "first": first,
+            "first_snapshot": Dataset.open(root / "a").snapshot_id}
 
 
 def test_render_writes_views(stores):
     assert stores["first"].views_added == 2 and stores["first"].frames_rendered == 6
-    ep = Dataset.open(stores["a"]).episode("ep0")
+    ep = Dataset.open(stores["a"], at=stores["first_snapshot"]).episode("ep0")
     assert ep.view_ids() == ["0", "1"]
     rgb, depth, seg, sd = (ep[f"views/0/{n}"] for n in ("rgb", "depth", "segmentation", "stereo_depth"))
     assert rgb.shape == (3, 240, 320, 3) and rgb.dtype == np.uint8
@@ -47,11 +56,14 @@ def test_render_writes_views(stores):
     for key in ("key_light", "fill_light", "ambient", "parts", "table", "background"):
         assert key in attrs["appearance"]
     assert attrs["camera_sampling"]["preset"] == "hemisphere"
-    # stereo depth is a sensor's: mostly valid on the object, close to the clean depth
-    obj = (seg >= 2) & (depth > 0)
-    valid = obj & (sd > 0)
-    assert valid.sum() > 0.7 * obj.sum()
-    assert np.median(np.abs(sd[valid] - depth[valid]) / depth[valid]) < 0.02
+    # Stereo depth is a sensor's: mostly valid on the object (docs/stereo.md: >= 90%), close to the clean depth.
+    # Measured here (320x240, IR 424x240): 99.0% valid in view 0 and 95.9% in view 1, median error 0.78 / 0.83%.
+    for view in ep.view_ids():
+        depth, seg, sd = (ep[f"views/{view}/{n}"] for n in ("depth", "segmentation", "stereo_depth"))
+        obj = (seg >= 2) & (depth > 0)
+        valid = obj & (sd > 0)
+        assert valid.sum() >= 0.90 * obj.sum(), (view, valid.sum() / obj.sum())
+        assert np.median(np.abs(sd[valid] - depth[valid]) / depth[valid]) < 0.02
 
 
 def test_segmentation_and_depth_match_projected_meshes(stores):
@@ -195,30 +207,40 @@ def test_select_episodes(stores):
 
 
 def test_cli(stores, tmp_path):
+    # On its own copy of the unrendered store, so it passes alone and in any order (the tests above add views to a).
     from contactart_data.render.cli import render
 
+    path = tmp_path / "cli"
+    shutil.copytree(stores["unrendered"], path)
     runner = CliRunner()
     result = runner.invoke(render, ["--help"])
     assert result.exit_code == 0 and "Examples" in result.output and "--views" in result.output
-    result = runner.invoke(
-        render,
-        [
-            str(stores["a"]),
-            "--views",
-            "3",
-            "--width",
-            "320",
-            "--height",
-            "240",
-            "--stereo-width",
-            "424",
-            "--quiet",
-        ],
-    )
+    args = [str(path), "--views", "1", "--width", "64", "--height", "48", "--stereo", "none", "--quiet"]
+    result = runner.invoke(render, args)
+    assert result.exit_code == 0, result.output
+    assert "rendered 1 views (3 frame-views)" in result.output
+    assert Dataset.open(path).episode("ep0").view_ids() == ["0"]
+    result = runner.invoke(render, args)  # the view is there: nothing to do
     assert result.exit_code == 0, result.output
     assert "rendered 0 views" in result.output
-    result = runner.invoke(render, [str(stores["a"]), "--shader", "fancy"])
+    result = runner.invoke(render, [str(path), "--shader", "fancy"])
     assert isinstance(result.exception, ContactArtError)
+
+
+def test_rendering_is_identical_in_a_fresh_process(stores, tmp_path):
+    """`contactart render` in a new process, on a copy of the store before the fixture rendered it, with the same
+    options: the store equals the fixture's in-process render (at its snapshot) node for node, every array
+    (rgb, depth, segmentation, stereo_depth of both views) and every attribute (sensor, labels, appearance,
+    cameras, render.software), by tools/compare_stores.py. Nothing is excluded: the view attributes hold no
+    timings, and the package versions are the same in both processes."""
+    path = tmp_path / "fresh"
+    shutil.copytree(stores["unrendered"], path)
+    res = subprocess.run([EXE, "render", str(path), "--views", "2", "--width", "320", "--height", "240",
+                          "--stereo-width", "424", "--quiet"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = assert_stores_identical(stores["a"], path, at=stores["first_snapshot"], at_b="main")
+    print("render across processes:", summary)
+    assert int(summary.split()[0]) >= 2 * 4, summary
 
 
 @pytest.mark.parametrize("where", ["writer", "renderer"])

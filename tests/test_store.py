@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import signal
@@ -9,6 +10,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections import Counter
 from pathlib import Path
 
 import icechunk
@@ -156,39 +158,185 @@ def test_sigkill_mid_episode_leaves_last_commit(tmp_path):
     validate(path)
 
 
-def test_two_processes_append_concurrently(tmp_path):
-    path = tmp_path / "ds"
-    Dataset.create(path)
-    go = tmp_path / "go"
-    script = textwrap.dedent(
-        """
-        import os, sys, time
-        from contactart_data.store import Dataset
-        from contactart_data.store.synthetic import synthetic_episode
-        seed, go = int(sys.argv[1]), sys.argv[2]
-        ds = Dataset.open(sys.argv[3])
-        with ds.write(f"writer {seed}") as batch:
-            attrs, arrays = synthetic_episode(seed, n_frames=50)
-            batch.add_episode(f"ep{seed}", attrs, arrays)
-            while not os.path.exists(go):  # both sessions are open on the same parent snapshot
-                time.sleep(0.01)
-        print(batch.snapshot_id)
-        """
-    )
-    procs = [
-        subprocess.Popen([sys.executable, "-c", script, str(s), str(go), str(path)], stdout=subprocess.PIPE, text=True)
-        for s in (1, 2)
-    ]
-    time.sleep(3)
-    go.touch()
-    outs = [p.communicate(timeout=120)[0].strip() for p in procs]
-    assert [p.returncode for p in procs] == [0, 0]
-    assert len(set(outs)) == 2
+# A writer that opens its batch on the branch tip, adds one episode, then waits until every other writer has its
+# batch open too before committing: all batches start from the same parent snapshot, so every commit after the
+# first must rebase (docs/format.md, "Concurrent writers"). Prints the batch's parent and its new snapshot.
+_HANDSHAKE_WRITER = textwrap.dedent(
+    """
+    import json, os, sys, time
+    from contactart_data.store import Dataset
+    from contactart_data.store.synthetic import synthetic_episode
+    path, seed, episode_id, me, others = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4], sys.argv[5:]
     ds = Dataset.open(path)
+    with ds.write(f"writer {seed}") as batch:
+        attrs, arrays = synthetic_episode(seed, n_frames=50)
+        assert batch.add_episode(episode_id, attrs, arrays)
+        parent = batch.session.snapshot_id
+        open(me, "w").close()
+        deadline = time.time() + 120
+        while not all(os.path.exists(o) for o in others):  # every batch is open before any commits
+            if time.time() > deadline:
+                sys.exit("the other writers never opened their batches")
+            time.sleep(0.01)
+    print(json.dumps({"parent": parent, "snapshot": batch.snapshot_id}))
+    """
+)
+
+
+def _handshake_writers(path: Path, tmp_path: Path, jobs: list[tuple[int, str]]) -> list[subprocess.CompletedProcess]:
+    """Run one _HANDSHAKE_WRITER per (seed, episode id) at once; their results in the same order."""
+    flags = [tmp_path / f"open-{seed}-{episode_id}" for seed, episode_id in jobs]
+    procs = [
+        subprocess.Popen([sys.executable, "-c", _HANDSHAKE_WRITER, str(path), str(seed), episode_id, str(flag),
+                          *(str(f) for f in flags if f != flag)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for (seed, episode_id), flag in zip(jobs, flags, strict=True)
+    ]
+    out = []
+    for (seed, episode_id), proc in zip(jobs, procs, strict=True):
+        stdout, stderr = proc.communicate(timeout=180)
+        out.append(subprocess.CompletedProcess([seed, episode_id], proc.returncode, stdout, stderr))
+    return out
+
+
+def test_two_processes_append_concurrently(tmp_path):
+    """Two writers, both batches open on the same parent before either commits: both land, the second by rebasing
+    onto the first (its parent in the log is the first writer's snapshot)."""
+    path = tmp_path / "ds"
+    base = Dataset.create(path).snapshot_id
+    runs = _handshake_writers(path, tmp_path, [(1, "ep1"), (2, "ep2")])
+    assert [r.returncode for r in runs] == [0, 0], [r.stderr[-2000:] for r in runs]
+    results = [json.loads(r.stdout.strip().splitlines()[-1]) for r in runs]
+    # The handshake held: both batches started from the same snapshot, so the two commits overlapped.
+    assert [r["parent"] for r in results] == [base, base]
+    ds = Dataset.open(path)
+    log = ds.log()
+    # Newest first: the later commit, then the earlier one it was rebased onto, then their common parent.
+    assert {log[0].snapshot_id, log[1].snapshot_id} == {r["snapshot"] for r in results}
+    assert log[2].snapshot_id == base
+    assert {log[0].message, log[1].message} == {"writer 1", "writer 2"}
+    assert ds.snapshot_id == log[0].snapshot_id
     assert ds.episode_ids() == ["ep1", "ep2"]
     for seed in (1, 2):
+        attrs, arrays = synthetic_episode(seed, n_frames=50)
+        ep = ds.episode(f"ep{seed}")
+        for name, value in arrays.items():
+            assert np.array_equal(ep[name], value), (seed, name)
+        assert ep.attrs["episode_id"] == f"ep{seed}" and ep.attrs["seed"] == attrs["seed"]
+    validate(path)
+
+
+def test_two_processes_adding_the_same_episode_one_is_refused(tmp_path):
+    """Two writers add the same episode id (different data) from the same parent: one lands, the other is refused
+    with the documented one-line message, nothing of it is stored, and re-running it resumes (no new commit)."""
+    path = tmp_path / "ds"
+    base = Dataset.create(path).snapshot_id
+    runs = _handshake_writers(path, tmp_path, [(1, "ep1"), (2, "ep1")])
+    codes = sorted(r.returncode for r in runs)
+    assert codes[0] == 0 and codes[1] != 0, [(r.returncode, r.stderr[-2000:]) for r in runs]
+    winner = next(r for r in runs if r.returncode == 0)
+    loser = next(r for r in runs if r.returncode != 0)
+    assert json.loads(winner.stdout.strip().splitlines()[-1])["parent"] == base
+    assert "another writer added the same episodes meanwhile" in loser.stderr, loser.stderr[-2000:]
+    assert "re-run to resume" in loser.stderr
+    ds = Dataset.open(path)
+    assert ds.log()[0].message == f"writer {winner.args[0]}"
+    assert ds.log()[1].snapshot_id == base  # one commit on top of the parent, not two
+    assert ds.episode_ids() == ["ep1"]
+    _, arrays = synthetic_episode(winner.args[0], n_frames=50)
+    for name, value in arrays.items():
+        assert np.array_equal(ds.episode("ep1")[name], value), name  # the winner's data, not a mix
+    validate(path)
+    # Re-running the refused writer resumes: the episode exists, so it adds nothing and makes no commit.
+    with ds.write("writer again") as batch:
+        attrs, arrays = synthetic_episode(loser.args[0], n_frames=50)
+        assert batch.add_episode("ep1", attrs, arrays) is False
+    assert batch.snapshot_id is None and ds.reopen().snapshot_id == ds.snapshot_id
+
+
+def test_sigkill_inside_commit_leaves_old_or_new_snapshot(tmp_path):
+    """SIGKILL at many delays after a writer enters its commit (its chunks are written; the commit then writes
+    manifests, a transaction log, the snapshot and moves the branch ref, ~10 ms here): every time the store
+    validates and reads at the old snapshot (the episode absent) or at the new one (the episode and its view
+    whole), never a mix; and the kills did land inside the commit, with part of its files written."""
+    path = tmp_path / "ds"
+    Dataset.create(path)
+    script = textwrap.dedent(
+        """
+        import sys, time
+        from contactart_data.store import Dataset
+        from contactart_data.store.synthetic import synthetic_episode, synthetic_view
+        seed = int(sys.argv[2])
+        ds = Dataset.open(sys.argv[1])
+        with ds.write(f"ep{seed}") as batch:
+            attrs, arrays = synthetic_episode(seed, n_frames=50)
+            batch.add_episode(f"ep{seed}", attrs, arrays)
+            vattrs, varrays = synthetic_view(seed, n_frames=50, width=64, height=48)
+            batch.add_view(f"ep{seed}", "0", vattrs, varrays)
+            sys.stdout.write("committing\\n")
+            sys.stdout.flush()
+            start = time.perf_counter()
+        print(time.perf_counter() - start, flush=True)
+        """
+    )
+
+    def commit_files() -> set[str]:
+        return {f"{d}/{name}" for d in ("manifests", "snapshots", "transactions") if (path / d).is_dir()
+                for name in os.listdir(path / d)}
+
+    def writer(seed: int) -> subprocess.Popen:
+        proc = subprocess.Popen([sys.executable, "-c", script, str(path), str(seed)], stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline() == "committing\n", "the writer died before its commit"
+        return proc
+
+    def check_whole(ds: Dataset, seed: int) -> None:
+        ep = ds.episode(f"ep{seed}")
+        assert ep.view_ids() == ["0"], f"ep{seed} stored without its view"
         _, arrays = synthetic_episode(seed, n_frames=50)
-        assert np.array_equal(ds.episode(f"ep{seed}")["sim/hand_keypoints"], arrays["sim/hand_keypoints"])
+        _, varrays = synthetic_view(seed, n_frames=50, width=64, height=48)
+        for name, value in [*arrays.items(), *((f"views/0/{n}", v) for n, v in varrays.items())]:
+            assert np.array_equal(ep[name], value), (seed, name)
+
+    # Calibration: one commit that is not killed, timed inside the writer.
+    proc = writer(0)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0
+    commit_s = [float(out.strip())]  # commit durations seen: the delays follow the machine's speed
+    stored = ["ep0"]
+    check_whole(Dataset.open(path), 0)
+    rng = np.random.default_rng(0)
+    outcomes = []
+    for seed in range(1, 61):
+        before, files = Dataset.open(path), commit_files()
+        proc = writer(seed)
+        time.sleep(rng.uniform(0.0, 1.5 * float(np.median(commit_s))))  # most land inside the commit
+        proc.send_signal(signal.SIGKILL)
+        out, _ = proc.communicate(timeout=60)
+        if out.endswith("\n"):  # it finished its commit before the kill, and said how long it took
+            commit_s.append(float(out.strip()))
+        written = commit_files() - files
+        validate(path)
+        after = Dataset.open(path)
+        if after.snapshot_id == before.snapshot_id:
+            assert after.episode_ids() == sorted(stored), seed
+            # Killed before the commit wrote anything, or between its writes (orphaned manifests, snapshot).
+            wrote = "+".join(sorted({w.split("/")[0] for w in written}))
+            outcomes.append(f"old, {wrote} written" if written else "old")
+        else:
+            assert after.log()[1].snapshot_id == before.snapshot_id
+            stored.append(f"ep{seed}")
+            assert after.episode_ids() == sorted(stored), seed
+            check_whole(after, seed)
+            outcomes.append("new")
+        inside = [o for o in outcomes if o.startswith("old, ")]
+        if inside and "new" in outcomes and len(outcomes) >= 12:
+            break
+    print(f"commit {1000 * np.median(commit_s):.1f} ms; kills: {dict(Counter(outcomes))}")
+    assert inside, outcomes  # some kills landed between the commit's writes
+    assert "new" in outcomes, outcomes
+    # The store still takes new commits after the crashes.
+    _add(Dataset.open(path), [99])
+    assert "ep99" in Dataset.open(path).episode_ids()
     validate(path)
 
 
@@ -240,7 +388,10 @@ def test_cli_errors_are_one_line_exit_2(tmp_path):
         assert res.returncode == 2, (args, res.stderr)
         assert message in res.stderr
         assert "Traceback" not in res.stderr
-        assert len(res.stderr.strip().splitlines()) <= 10
+        # exactly one error line; validate may add its documented "  also: <next problem>" lines (store/cli.py)
+        lines = res.stderr.strip("\n").splitlines()
+        errors = [ln for ln in lines if not (args[0] == "validate" and ln.startswith("  also: "))]
+        assert len(errors) == 1 and errors[0].startswith("error: "), (args, res.stderr)
     assert not (tmp_path / "x").exists()
     ok = subprocess.run([exe, "validate", str(path), "--at", Dataset.open(path).log()[1].snapshot_id],
                         capture_output=True, text=True, timeout=120)

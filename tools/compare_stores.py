@@ -1,10 +1,11 @@
 """Compare two contactart datasets array by array: the stored data of a refactor should be bit-identical.
 
-    python tools/compare_stores.py A B [--at REF] [--ignore-attr KEY ...] [--max-lines N]
+    python tools/compare_stores.py A B [--at REF] [--at-b REF] [--ignore-attr KEY ...] [--max-lines N]
 
-Both icechunk repositories are opened read-only at REF (a tag, branch or snapshot id; default: branch main)
-straight through icechunk and zarr, independently of the contactart_data code under test. Every group and
-array is walked recursively; compared are the set of nodes, each array's dtype, shape, bytes and storage
+Both icechunk repositories are opened read-only at REF (a tag, branch or snapshot id; default: branch main;
+`--at-b REF` opens B at its own REF, e.g. A at a snapshot of its history against B's main) straight through
+icechunk and zarr, independently of the contactart_data code under test. Every group and array is walked
+recursively; compared are the set of nodes, each array's dtype, shape, bytes and storage
 layout (chunks, shards, codecs, fill value), and the attributes of every group and array (JSON-equal, leaf by
 leaf; an array counts as identical only when its attributes are too). One line per difference, then a
 summary; exit 0 when identical, 1 otherwise.
@@ -126,16 +127,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("a", help="first dataset (icechunk repository folder)")
     parser.add_argument("b", help="second dataset")
     parser.add_argument("--at", default=None, help="tag, branch or snapshot id opened in both (default: main)")
+    parser.add_argument("--at-b", default=None, help="open B at this ref instead of --at's")
     parser.add_argument("--ignore-attr", action="append", default=[], metavar="KEY",
                         help="attribute key or dotted path (fnmatch pattern) left out; repeatable")
     parser.add_argument("--max-lines", type=int, default=200, help="difference lines printed at most")
     args = parser.parse_args(argv)
     patterns: list[str] = args.ignore_attr
 
-    (root_a, tags_a), (root_b, tags_b) = open_root(args.a, args.at), open_root(args.b, args.at)
+    at_b = args.at if args.at_b is None else args.at_b
+    (root_a, tags_a), (root_b, tags_b) = open_root(args.a, args.at), open_root(args.b, at_b)
     nodes_a, nodes_b = nodes(root_a), nodes(root_b)
     out: list[str] = []
-    if tags_a != tags_b:
+    if tags_a != tags_b and at_b == args.at:
         out.append(f"tags: {tags_a} != {tags_b}")
     arrays = same_arrays = groups = attr_differ = attr_skipped = 0
     for path in sorted(nodes_a.keys() | nodes_b.keys()):
