@@ -228,3 +228,24 @@ def test_interrupted_export_resumes(small_dataset, tmp_path, monkeypatch):
     with h5py.File(out / "trajectory.h5") as f:
         assert sorted(f) == ["traj_0", "traj_1"]
         np.testing.assert_array_equal(f["traj_0/actions"][:], kept)
+
+
+def test_a_maniskill_env_does_not_change_our_physics(small_dataset, exported, tmp_path):
+    """SAPIEN's PhysX configuration is process-global and ManiSkill sets its own when it builds an env: an episode
+    recorded after a ManiSkill env in the same process is still bit-identical to one recorded before
+    (contactart_data.sim.physics_scene sets SAPIEN's defaults for every scene of ours)."""
+    from contactart_data.assets import generate_instance, load_asset_meta
+    from contactart_data.hand.resolve import load_hand_model
+    from contactart_data.record.episode import record_episode
+
+    folder = generate_instance("trashcan", 0, tmp_path)
+    meta, model = load_asset_meta(folder), load_hand_model()
+    before = record_episode(folder, meta, model, 7, fps=10.0).arrays
+    doc = json.loads((exported / "trajectory.json").read_text())
+    env = _make_env(doc)
+    env.reset(**doc["episodes"][0]["reset_kwargs"])
+    env.close()
+    after = record_episode(folder, meta, model, 7, fps=10.0).arrays
+    assert sorted(before) == sorted(after)
+    for key in before:
+        np.testing.assert_array_equal(before[key], after[key], err_msg=key)

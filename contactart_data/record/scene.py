@@ -6,11 +6,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import sapien
 
 from contactart_data.assets import load_articulation
 from contactart_data.hand.model import HandModel
 from contactart_data.hand.sim_hand import DriveGains, SimHand
+from contactart_data.sim import physics_scene
 
 # Passive joint behaviour of the object: a little friction and damping, as real hinges and runners have.
 JOINT_FRICTION = 0.02
@@ -52,7 +52,7 @@ class RecordScene:
         sim_hz: float,
         gains: DriveGains = GRASP_GAINS,
     ):
-        self.scene = sapien.Scene()
+        self.scene = physics_scene()
         self.scene.set_timestep(1.0 / sim_hz)
         self.meta = meta
         self.object = load_articulation(self.scene, Path(asset_dir) / meta["urdf"])

@@ -22,6 +22,7 @@ from contactart_data.conventions.slots import SEG_BACKGROUND, SEG_FIRST_PART, SE
 from contactart_data.errors import ContactArtError
 from contactart_data.render.cameras import Camera
 from contactart_data.render.stereo import ActiveStereoSensor, StereoConfig
+from contactart_data.sim import physics_scene
 
 SHADERS = ("minimal", "default", "rt")
 _HIDDEN = (0.0, 0.0, -1000.0)
@@ -147,7 +148,7 @@ class EpisodeScene:
             raise ContactArtError(
                 f"link_pose has shape {self.link_pose.shape}, expected [T, {len(self.link_names)}, 7] for link_names"
             )
-        self.scene = scene = sapien.Scene()
+        self.scene = scene = physics_scene()
         asset_dir = Path(asset_dir)
         robot = read_urdf(asset_dir / meta.get("urdf", "object.urdf"))
         visuals = {link.name: link.visuals for link in robot.links}
