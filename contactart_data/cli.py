@@ -51,9 +51,9 @@ class _Main(click.Group):
         except ContactArtError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(2)
-        except (OSError, Exception) as exc:  # noqa: B014 - OSError first: the common case
-            if isinstance(exc, click.exceptions.ClickException | click.exceptions.Exit | click.exceptions.Abort):
-                raise
+        except (click.exceptions.ClickException, click.exceptions.Exit, click.exceptions.Abort):
+            raise  # click prints these itself
+        except Exception as exc:
             line = _foreign_error(exc)
             if line is None:
                 raise

@@ -57,6 +57,24 @@ class DriveGains:
     finger_damping: float = 0.08
     finger_force_limit: float = 5.0
 
+    def for_joint(self, name: str) -> tuple[float, float, float]:
+        """(stiffness, damping, force limit) of a hand joint by its name: root translation (root_t*), root
+        rotation (root_r*), or finger."""
+        if name.startswith("root_t"):
+            return self.root_stiffness, self.root_damping, self.root_force_limit
+        if name.startswith("root_r"):
+            return self.rot_stiffness, self.rot_damping, self.rot_force_limit
+        return self.finger_stiffness, self.finger_damping, self.finger_force_limit
+
+
+def rest_geometry(layer: HandLayer, shape: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(joints [16, 3], keypoints [21, 3], vertices [V, 3]) of the hand at rest (zero pose) at `shape` [10],
+    from a float64 HandLayer: what add_hand_links builds the links and colliders from."""
+    with torch.no_grad():
+        rest = layer(torch.zeros(1, 48, dtype=torch.float64), torch.tensor(np.asarray(shape, np.float64)[None]),
+                     return_vertices=True)
+    return rest.joints[0].numpy(), rest.keypoints[0].numpy(), rest.vertices[0].numpy()
+
 
 def _capsule_pose(start: np.ndarray, end: np.ndarray) -> tuple[sapien.Pose, float]:
     """Pose (in the link frame, origin at start) placing a capsule's x axis along start->end, and half its length."""
@@ -278,13 +296,7 @@ class SimHand:
         self.gains = gains
         self.limits = joint_limits(self.model.side)
         self.layer = HandLayer(self.model, dtype=torch.float64)
-        with torch.no_grad():
-            rest = self.layer(
-                torch.zeros(1, 48, dtype=torch.float64), torch.tensor(self.shape[None]), return_vertices=True
-            )
-        self.rest_joints = rest.joints[0].numpy()  # [16, 3]
-        self.rest_keypoints = rest.keypoints[0].numpy()
-        rest_verts = rest.vertices[0].numpy()
+        self.rest_joints, self.rest_keypoints, rest_verts = rest_geometry(self.layer, self.shape)
         builder = scene.create_articulation_builder()
         hull_dir = tempfile.TemporaryDirectory(prefix="contactart-palm-")  # SAPIEN reads it when it builds
         self.collider_sizes = add_hand_links(
@@ -303,15 +315,7 @@ class SimHand:
         self._root_names = ["root_tx", "root_ty", "root_tz", "root_rx", "root_ry", "root_rz"]
         self._finger_names = [[f"{JOINT_NAMES[j]}_{a}" for a in "xyz"] for j in range(1, NUM_JOINTS)]
         for jname, joint in self.joints.items():
-            g = self.gains
-            if jname.startswith("root_t"):
-                joint.set_drive_properties(g.root_stiffness, g.root_damping, g.root_force_limit, "force")
-            elif jname.startswith("root_r"):
-                joint.set_drive_properties(g.rot_stiffness, g.rot_damping, g.rot_force_limit, "force")
-            else:
-                joint.set_drive_properties(
-                    g.finger_stiffness, g.finger_damping, g.finger_force_limit, "force"
-                )
+            joint.set_drive_properties(*self.gains.for_joint(jname), "force")
         self.link_by_joint = {
             j: self.articulation.find_link_by_name(f"{name}_{JOINT_NAMES[j]}") for j in range(1, 16)
         }

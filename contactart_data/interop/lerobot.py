@@ -194,9 +194,8 @@ def export_lerobot(ds: Dataset, episode_ids: list[str], out: Path, *, progress: 
         chunk, file = _location(k)
         t = int(ep.attrs["n_frames"])
         done = progress_dir / f"{k:06d}.json"
-        if done.is_file() and json.loads(done.read_text())["episode"] == ep.episode_id:
-            record = json.loads(done.read_text())
-        else:
+        record = json.loads(done.read_text()) if done.is_file() else None
+        if record is None or record["episode"] != ep.episode_id:
             state, action = episode_frames(ep, n_joints)
             frame_index = np.arange(t, dtype=np.int64)
             columns = {

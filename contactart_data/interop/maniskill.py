@@ -123,15 +123,15 @@ def episode_trajectory(ep: EpisodeReader, spec: dict[str, Any]) -> dict[str, np.
     }
 
 
-def _episode_entry(k: int, ep: EpisodeReader, spec: dict[str, Any]) -> dict[str, Any]:
+def _episode_entry(k: int, ep: EpisodeReader, spec: dict[str, Any], success: bool) -> dict[str, Any]:
+    """The json's episodes[k]; `success` is the traj group's last success value."""
     seed = int(ep.attrs["seed"]) % _SEED_MOD
-    qpos = np.asarray(ep["sim/qpos"], dtype=np.float64)
     return {
         "episode_id": k,
         "episode_seed": seed,
         "control_mode": CONTROL_MODE,
         "elapsed_steps": int(ep.attrs["n_frames"]) - 1,
-        "success": bool(_opening(qpos, spec)[-1] >= spec["min_opening"]),  # read by success_only loaders
+        "success": bool(success),  # read by success_only loaders
         "reset_kwargs": {"seed": seed, "options": {"reconfigure": True, "episode": spec}},
         "contactart_episode": ep.episode_id,
         "contactart_seed": int(ep.attrs["seed"]),
@@ -166,10 +166,10 @@ def export_maniskill(
         for k, ep in enumerate(readers):
             asset_dir = ds.export_asset(ep.attrs["asset_id"], out / "assets")
             spec = episode_spec(ds, ep, asset_dir)
-            entries.append(_episode_entry(k, ep, spec))
             name = f"traj_{k}"
             g = f.get(name)
             if g is not None and g.attrs.get("contactart_episode") == ep.episode_id and g.attrs.get("complete"):
+                entries.append(_episode_entry(k, ep, spec, g["success"][-1]))
                 if progress:
                     progress(ep.episode_id)
                 continue
@@ -182,6 +182,7 @@ def export_maniskill(
                 g.create_dataset(key, data=value)
             g.attrs["complete"] = True
             f.flush()
+            entries.append(_episode_entry(k, ep, spec, arrays["success"][-1]))
             if progress:
                 progress(ep.episode_id)
         for name in [n for n in f if n.startswith("traj_") and int(n[5:]) >= len(readers)]:

@@ -44,7 +44,7 @@ from contactart_data.errors import InteropError
 from contactart_data.hand.layer import HandLayer
 from contactart_data.hand.limits import joint_limits
 from contactart_data.hand.resolve import load_hand_model_for
-from contactart_data.hand.sim_hand import DriveGains, add_hand_links
+from contactart_data.hand.sim_hand import DriveGains, add_hand_links, rest_geometry
 from contactart_data.record.scene import GRASP_GAINS, JOINT_DAMPING, JOINT_FRICTION
 
 ENV_ID = "ContactArt-Replay-v1"
@@ -55,21 +55,6 @@ CONTROL_MODE = "pd_joint_pos"
 # One episode can last long at a high fps; replay lengths come from the json's elapsed_steps anyway.
 MAX_EPISODE_STEPS = 100_000
 _SKIN = [0.85, 0.66, 0.55, 1.0]
-
-
-def _gains_per_joint(names: list[str], gains: DriveGains) -> tuple[list[float], list[float], list[float]]:
-    """SimHand's drive gains (hand/sim_hand.SimHand.__init__) per joint name: root translation, root rotation,
-    fingers."""
-    out = []
-    for n in names:
-        if n.startswith("root_t"):
-            out.append((gains.root_stiffness, gains.root_damping, gains.root_force_limit))
-        elif n.startswith("root_r"):
-            out.append((gains.rot_stiffness, gains.rot_damping, gains.rot_force_limit))
-        else:
-            out.append((gains.finger_stiffness, gains.finger_damping, gains.finger_force_limit))
-    s, d, f = zip(*out, strict=True)
-    return list(s), list(d), list(f)
 
 
 def _render_backend() -> str:
@@ -99,16 +84,13 @@ class ContactArtHand(BaseAgent):
         # The episode's own hand model, or a one-line HandModelError naming it (hand/resolve.py).
         model = load_hand_model_for(self.hand_model, where="the exported episode")
         shape = np.asarray(self.hand_shape, dtype=np.float64).reshape(10)
-        layer = HandLayer(model, dtype=torch.float64)
-        with torch.no_grad():
-            rest = layer(torch.zeros(1, 48, dtype=torch.float64), torch.tensor(shape[None]), return_vertices=True)
+        joints, keypoints, vertices = rest_geometry(HandLayer(model, dtype=torch.float64), shape)
         builder = self.scene.create_articulation_builder()
         builder.set_name(HAND_NAME)
         builder.initial_pose = sapien.Pose()
         with tempfile.TemporaryDirectory(prefix="contactart-palm-") as work:
             add_hand_links(
-                builder, model, rest.joints[0].numpy(), rest.keypoints[0].numpy(), rest.vertices[0].numpy(),
-                joint_limits(model.side), sapien.physx.PhysxMaterial(1.0, 1.0, 0.0), 1000.0, HAND_NAME, Path(work),
+                builder, model, joints, keypoints, vertices, joint_limits(model.side), sapien.physx.PhysxMaterial(1.0, 1.0, 0.0), 1000.0, HAND_NAME, Path(work),
             )
             skin = sapien.render.RenderMaterial(base_color=_SKIN)
             for link in builder.link_builders:
@@ -127,7 +109,7 @@ class ContactArtHand(BaseAgent):
     @property
     def _controller_configs(self) -> dict[str, Any]:
         names = [j.name for j in self.robot.active_joints]
-        stiffness, damping, force = _gains_per_joint(names, self.gains)
+        stiffness, damping, force = (list(x) for x in zip(*(self.gains.for_joint(n) for n in names), strict=True))
         return {
             CONTROL_MODE: PDJointPosControllerConfig(
                 names, lower=None, upper=None, stiffness=stiffness, damping=damping, force_limit=force,
