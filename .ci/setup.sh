@@ -5,7 +5,7 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 VENV=.venv
 TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
-EXTRAS=${EXTRAS:-dev,video,maniskill,lerobot}
+EXTRAS=${EXTRAS:-dev,video,maniskill,lerobot,scale}
 
 log() { printf '[setup] %s\n' "$*"; }
 

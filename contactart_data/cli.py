@@ -66,15 +66,24 @@ class _Main(click.Group):
 
 @click.group(cls=_Main, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="contactart")
-def main() -> None:
+@click.option("--endpoint", metavar="URL", default=None,
+              help="S3 endpoint for s3:// datasets (sets AWS_ENDPOINT_URL; credentials come from AWS_* variables).")
+def main(endpoint: str | None) -> None:
     """Hand-object interaction datasets from SAPIEN: record, render, label, store, load.
+
+    Every DATASET is a folder or an S3 URL (s3://bucket/prefix; docs/scale.md).
 
     \b
     Examples:
       contactart init data/demo
       contactart info data/demo
-      contactart log data/demo
+      contactart --endpoint http://127.0.0.1:8333 init s3://bucket/demo
+      contactart render s3://bucket/demo --ray auto
     """
+    if endpoint:
+        import os
+
+        os.environ["AWS_ENDPOINT_URL"] = endpoint  # read by store/location.py here and in worker processes
 
 
 def _register() -> None:

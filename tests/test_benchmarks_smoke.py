@@ -43,6 +43,12 @@ SMOKE = {
          "--stereo-width", "128", "--stereo-repeats", "1", "--repeats", "1"],
         r"^  ratio full / bare\s+\d+\.\d\d \(runs: ",
     ),
+    # A SeaweedFS server and a Ray head of 1 CPU on loopback, 2 episodes at 64x48: about 70 s.
+    "scale_bench.py": (
+        ["--episodes", "2", "--views", "1", "--width", "64", "--height", "48", "--stereo-width", "128",
+         "--noop-tasks", "4", "--forks", "4", "--workers", "1"],
+        r"^  ray, 1 worker\(s\), s3\s+[\d.]+ frame-views/s .*efficiency \d+\.\d\d;",
+    ),
     # Its smallest settings (W x H is fixed at 640x480): about 20 s, the slowest of these.
     "store_bench.py": (
         ["--frames", "2", "--views", "1", "--repeats", "1", "--dir", "{tmp}"],

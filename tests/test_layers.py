@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 # it from below the loaders hides an upward edge.
 TOP = "__init__"
 _BASE = frozenset({"errors", "conventions", "_version"})
-_UNDER_STAGES = _BASE | {"sim", "store"}
+_UNDER_STAGES = _BASE | {"sim", "store", "scale"}
 _ANY = frozenset({"*"})
 
 # layer -> the layers it may import besides itself ("*": any). A layer missing here fails the test, so a new
@@ -34,6 +34,8 @@ ALLOWED: dict[str, frozenset[str]] = {
     "sim": _BASE,
     # the hub every stage reads and writes; it knows formats, not stages
     "store": _BASE,
+    # Ray tasks writing into icechunk forks (issue 17): infrastructure under the stages, over the store
+    "scale": _BASE | {"store"},
     # stages, in order
     "assets": _BASE,
     "hand": _BASE,

@@ -2,7 +2,8 @@
 
     python tools/compare_stores.py A B [--at REF] [--at-b REF] [--ignore-attr KEY ...] [--max-lines N]
 
-Both icechunk repositories are opened read-only at REF (a tag, branch or snapshot id; default: branch main;
+A and B are folders or S3 URLs (`s3://bucket/prefix`, endpoint and keys from AWS_ENDPOINT_URL,
+AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY). Both icechunk repositories are opened read-only at REF (a tag, branch or snapshot id; default: branch main;
 `--at-b REF` opens B at its own REF, e.g. A at a snapshot of its history against B's main) straight through
 icechunk and zarr, independently of the contactart_data code under test. Every group and array is walked
 recursively; compared are the set of nodes, each array's dtype, shape, bytes and storage
@@ -22,6 +23,7 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import json
+import os
 import sys
 from typing import Any
 
@@ -30,9 +32,22 @@ import numpy as np
 import zarr
 
 icechunk.set_logs_filter("error")
+def storage(path: str) -> icechunk.Storage:
+    """A folder, or `s3://bucket/prefix` with the endpoint and keys of the AWS_* environment variables."""
+    if not path.startswith("s3://"):
+        return icechunk.local_filesystem_storage(path)
+    bucket, _, prefix = path[len("s3://"):].partition("/")
+    endpoint = os.environ.get("AWS_ENDPOINT_URL") or None
+    return icechunk.s3_storage(
+        bucket=bucket, prefix=prefix.strip("/") or None, endpoint_url=endpoint,
+        allow_http=bool(endpoint and endpoint.startswith("http://")), force_path_style=endpoint is not None,
+        region=os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION") or "us-east-1",
+        access_key_id=os.environ.get("AWS_ACCESS_KEY_ID"), secret_access_key=os.environ.get("AWS_SECRET_ACCESS_KEY"))
+
+
 def open_root(path: str, at: str | None) -> tuple[zarr.Group, list[str]]:
     """The root group of the icechunk repository at `path`, read-only at `at`, and the repository's tags."""
-    repo = icechunk.Repository.open(icechunk.local_filesystem_storage(path))
+    repo = icechunk.Repository.open(storage(path))
     tags = sorted(repo.list_tags())
     if at is None or at in repo.list_branches():
         session = repo.readonly_session(branch=at or "main")

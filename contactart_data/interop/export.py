@@ -100,10 +100,14 @@ def export_dataset(
     if not episodes:
         raise InteropError(f"dataset {path} has no episodes to export")
     out = Path(out)
-    src = Path(path).resolve()
-    if out.resolve() == src or src.is_relative_to(out.resolve()) or out.resolve().is_relative_to(src):
-        raise InteropError(f"--out {out} overlaps the dataset {path}: export to a folder outside it")
-    job = {"format": o.to, "dataset": str(Path(path).resolve()), "snapshot": ds.snapshot_id, "episodes": episodes}
+    if isinstance(ds.path, Path):
+        src = ds.path.resolve()
+        if out.resolve() == src or src.is_relative_to(out.resolve()) or out.resolve().is_relative_to(src):
+            raise InteropError(f"--out {out} overlaps the dataset {path}: export to a folder outside it")
+        source = str(src)
+    else:
+        source = str(ds.path)  # an S3 URL
+    job = {"format": o.to, "dataset": source, "snapshot": ds.snapshot_id, "episodes": episodes}
     if o.to == "hdf5":
         job["compression"] = o.compression
     summary = ExportSummary(o.to, out, episodes)

@@ -7,10 +7,11 @@ from rich.console import Console
 from rich.table import Table
 
 from contactart_data.label.stage import LabelOptions, label_contacts
+from contactart_data.scale.cli_options import ray_option, ray_options
 
 
 @click.command("label-contacts")
-@click.argument("dataset", type=click.Path())
+@click.argument("dataset")
 @click.option("--threshold", default=LabelOptions.threshold, show_default=True, help="Contact distance threshold in metres.")
 @click.option("--surface-samples", default=LabelOptions.surface_samples, show_default=True,
               help="Surface samples per instance: a count, or 'auto' for one per (6 mm)^2 of surface (>= 4096).")
@@ -19,8 +20,9 @@ from contactart_data.label.stage import LabelOptions, label_contacts
               help="Which rendered depth the point clouds are back-projected from.")
 @click.option("--episodes", default=None,
               help="Episode ids, glob patterns or category:NAME, comma-separated (default: all).")
+@ray_option
 def label_contacts_cmd(dataset: str, threshold: float, surface_samples: str, points: int, depth: str,
-                       episodes: str | None) -> None:
+                       episodes: str | None, ray_address: str | None) -> None:
     """Contact labels: object-level contact maps per episode, labelled partial point clouds per rendered view.
 
     The object map holds each surface sample's distance to the hand and its contact label, per frame. Each
@@ -35,9 +37,10 @@ def label_contacts_cmd(dataset: str, threshold: float, surface_samples: str, poi
       contactart label-contacts data/demo
       contactart label-contacts data/demo --threshold 0.01 --episodes 'laptop-*'
       contactart label-contacts data/demo --surface-samples 4096
+      contactart label-contacts s3://bucket/demo --ray auto
     """
     options = LabelOptions(threshold=threshold, surface_samples=surface_samples, points=points, depth=depth)
-    summary = label_contacts(dataset, options, episodes=episodes)
+    summary = label_contacts(dataset, options, episodes=episodes, ray=ray_options(ray_address))
     table = Table(title=f"label-contacts {dataset}: {summary.labelset}", show_header=False)
     table.add_row("episodes labelled", str(summary.labelled))
     table.add_row("already labelled (skipped)", str(summary.skipped))

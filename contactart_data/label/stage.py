@@ -26,6 +26,7 @@ from contactart_data.contact import (
 from contactart_data.conventions.labelsets import object_set_name, pointcloud_set_name
 from contactart_data.conventions.seeds import stable_seed
 from contactart_data.errors import ContactArtError
+from contactart_data.scale import RayOptions, run_units
 from contactart_data.store import Dataset
 
 
@@ -181,15 +182,46 @@ def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_point
     return attrs, arrays
 
 
+def label_unit(url: str, fork, unit: tuple[str, bool, list[tuple[str, str, str]]], options: LabelOptions):
+    """A Ray task (scale/ray_pipeline.py): one episode's missing label sets written into the fork; returns the fork
+    and (object-set agreement or None, contact frames, [cloud frames per set])."""
+    from contactart_data.hand import load_hand_model_for
+    from contactart_data.store import WriteBatch
+
+    eid, do_object, clouds = unit
+    ds = Dataset.on_session(url, fork)
+    batch = WriteBatch(ds, fork)
+    model = load_hand_model_for(ds.hand_model, where=url)
+    agreement, frames, cloud_frames = None, 0, []
+    with tempfile.TemporaryDirectory(prefix="contactart-label-") as cache:
+        if do_object:
+            attrs, arrays = label_episode(ds, eid, options.threshold, options.surface_samples, Path(cache), model)
+            batch.add_labels(eid, options.object_set, attrs, arrays)
+            agreement, frames = attrs["agreement"], int(arrays["contact"].shape[0])
+        for view, kind, set_name in clouds:
+            attrs, arrays = label_view(ds, eid, view, kind, options.points, options.threshold, model)
+            batch.add_labels(eid, set_name, attrs, arrays)
+            cloud_frames.append(int(arrays["points"].shape[0]))
+    return fork, (agreement, frames, cloud_frames)
+
+
+def _pool(pooled: dict[str, list[int]], category: str, agreement: dict) -> None:
+    agg = pooled.setdefault(category, [0, 0])
+    agg[0] += round(agreement["physics_matched"] * agreement["physics_contacts"]) if (
+        agreement["physics_contacts"]) else 0
+    agg[1] += agreement["physics_contacts"]
+
+
 def label_contacts(
     path: str | os.PathLike,
     options: LabelOptions | None = None,
     *,
     episodes: str | None = None,
     progress: bool = True,
+    ray: RayOptions | None = None,
 ) -> LabelSummary:
     """Object-level contact maps for every episode, and labelled point clouds for every rendered view;
-    skips what is already labelled."""
+    skips what is already labelled. With `ray`, each episode's sets are one Ray task (one commit per episode)."""
     from contactart_data.hand import load_hand_model_for
 
     o = (options or LabelOptions()).check()
@@ -219,15 +251,31 @@ def label_contacts(
         *columns, disable=not progress
     ) as bar:
         job = bar.add_task("label", total=len(todo) + len(cloud_todo))
+        if ray is not None:
+            units = [(eid, eid in todo, [(v, k, n) for e, v, k, n in cloud_todo if e == eid]) for eid in ids]
+            units = [u for u in units if u[1] or u[2]]
+
+            def commit(session, fork, done) -> None:
+                (eid, do_object, clouds), _ = done
+                with ds.write(f"label {eid}: {int(do_object) + len(clouds)} sets", session=session) as batch:
+                    batch.merge(fork)
+
+            for (eid, do_object, clouds), (agreement, frames, cloud_frames) in run_units(
+                ds, units, label_unit, (o,), ray, commit
+            ):
+                if do_object:
+                    _pool(pooled, ds.episode(eid).attrs["category"], agreement)
+                    summary.labelled += 1
+                    summary.frames += frames
+                summary.clouds += len(clouds)
+                summary.cloud_frames += sum(cloud_frames)
+                bar.update(job, advance=int(do_object) + len(clouds))
+            todo, cloud_todo = [], []
         for eid in todo:
             attrs, arrays = label_episode(ds, eid, threshold, surface_samples, Path(cache), model)
             with ds.write(f"label {name} {eid}") as batch:
                 batch.add_labels(eid, name, attrs, arrays)
-            category = ds.episode(eid).attrs["category"]
-            agg = pooled.setdefault(category, [0, 0])
-            agg[0] += round(attrs["agreement"]["physics_matched"] * attrs["agreement"]["physics_contacts"]) if (
-                attrs["agreement"]["physics_contacts"]) else 0
-            agg[1] += attrs["agreement"]["physics_contacts"]
+            _pool(pooled, ds.episode(eid).attrs["category"], attrs["agreement"])
             summary.labelled += 1
             summary.frames += int(arrays["contact"].shape[0])
             bar.update(job, advance=1)

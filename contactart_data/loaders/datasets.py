@@ -27,6 +27,7 @@ from contactart_data.loaders.index import (
     set_name,
 )
 from contactart_data.loaders.targets import set_pose_targets
+from contactart_data.store.location import is_s3
 
 # Label-set arrays a point-cloud sample reads, and the names it returns them under.
 PC_ARRAYS = ("points", "seg", "nocs", "contact", "contact_dist", "pixel", "valid", "part_rot", "part_trans",
@@ -92,7 +93,7 @@ class _StoreDataset(torch.utils.data.Dataset):
             raise ContactArtError(f"depth must be 'stereo' or 'clean', got {depth!r}")
         if split not in (*SPLITS, "all") and split_file is None:
             raise ContactArtError(f"unknown split {split!r}; use train, val, test or all")
-        self.path = str(Path(path))
+        self.path = str(path) if is_s3(path) else str(Path(path))
         self.depth, self.points, self.threshold = depth, int(points), float(threshold)
         self.transform, self.seed, self.epoch, self.cache_sets = transform, int(seed), 0, int(cache_sets)
         # A folder for the on-disk set cache (loaders/setcache.py), or None to read every set from the store.

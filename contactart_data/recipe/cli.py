@@ -7,14 +7,16 @@ from rich.console import Console
 from rich.table import Table
 
 from contactart_data.recipe.run import load_recipe, run_recipe
+from contactart_data.scale.cli_options import ray_option, ray_options
 
 
 @click.command("run")
 @click.argument("recipe", type=click.Path())
-@click.option("--out", default=None, type=click.Path(), help="Dataset path (default: the recipe's `out`).")
+@click.option("--out", default=None, help="Dataset folder or s3:// URL (default: the recipe's `out`).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a recipe value, e.g. --set record.fps=5 --set 'assets.categories=[laptop]'.")
-def run(recipe: str, out: str | None, overrides: tuple[str, ...]) -> None:
+@ray_option
+def run(recipe: str, out: str | None, overrides: tuple[str, ...], ray_address: str | None) -> None:
     """Run a recipe: assets, record, render, label, tag, validate. Re-running resumes where it stopped.
 
     The recipe is checked against schemas/recipe.schema.json before any work starts.
@@ -24,9 +26,10 @@ def run(recipe: str, out: str | None, overrides: tuple[str, ...]) -> None:
       contactart run recipes/quickstart.yaml
       contactart run recipes/quickstart.yaml --out data/qs2 --set render.views=4
       contactart run recipes/partnet.yaml --set 'assets.partnet=[../shared/data/partnet_mobility/7310]'
+      contactart run recipes/contactart5.yaml --out s3://bucket/contactart5 --ray auto
     """
     spec = load_recipe(recipe, list(overrides))
-    summary = run_recipe(spec, out=out)
+    summary = run_recipe(spec, out=out, ray=ray_options(ray_address))
     table = Table(title=f"run {spec['name']} -> {summary.path}", show_header=False)
     table.add_row("episodes", str(summary.episodes))
     table.add_row("frames", str(summary.frames))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import os
+import tempfile
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -16,6 +17,8 @@ import yaml
 
 from contactart_data.conventions.overrides import set_dotted
 from contactart_data.errors import ContactArtError
+from contactart_data.scale import RayOptions
+from contactart_data.store.location import dataset_exists, is_s3
 from contactart_data.store.schema import load_json_schema
 
 
@@ -83,15 +86,17 @@ class RunSummary:
     first_episode: str | None = None
 
 
-def run_recipe(recipe: dict[str, Any], out: str | None = None, progress: bool = True) -> RunSummary:
-    """Run the recipe's stages in order: assets, record, render, label, tag; every stage resumes."""
+def run_recipe(recipe: dict[str, Any], out: str | None = None, progress: bool = True,
+               ray: RayOptions | None = None) -> RunSummary:
+    """Run the recipe's stages in order: assets, record, render, label, tag; every stage resumes. `out` may be an
+    S3 URL; with `ray`, record, render and label run one Ray task per episode (contactart_data/scale/)."""
     from contactart_data.store import Dataset, validate
 
     path = out or recipe.get("out") or f"data/{recipe['name']}"
     seed = int(recipe.get("seed", 0))
     assets = recipe["assets"]
     summary = RunSummary(path=str(path))
-    if not Path(path).exists():
+    if not dataset_exists(path):
         Dataset.create(path, categories=assets["categories"], split_seed=int(recipe.get("split", {}).get("seed", 0)),
                        description=f"recipe {recipe['name']}")
     ds = Dataset.open(path)
@@ -114,16 +119,20 @@ def run_recipe(recipe: dict[str, Any], out: str | None = None, progress: bool = 
     indices = list(range(instances)) if isinstance(instances, int) else list(instances)
     imported = None
     if assets.get("partnet"):
-        imported = Path(f"{path}.assets")
+        # Imported assets are a local folder beside the dataset (for an S3 dataset, in the temp folder): the
+        # record stage bundles them into the store, and Ray tasks receive them packed.
+        imported = (Path(tempfile.gettempdir()) / f"contactart-{recipe['name']}.assets" if is_s3(path)
+                    else Path(f"{path}.assets"))
         timed("assets", lambda: _import_partnet(assets["partnet"], imported))
     for category in assets["categories"]:
         if indices:
             result = timed("record", lambda c=category: record_dataset(path, c, rec_options, instances=indices,
-                                                                       progress=progress))
+                                                                       progress=progress, ray=ray))
             summary.rejected.update(result.reasons if result.rejected else {})
         if imported is not None and _has_category(imported, category):
             result = timed("record", lambda c=category: record_dataset(path, c, rec_options,
-                                                                       assets_dir=str(imported), progress=progress))
+                                                                       assets_dir=str(imported), progress=progress,
+                                                                       ray=ray))
             summary.rejected.update(result.reasons if result.rejected else {})
     # render
     from contactart_data.render.stage import RenderOptions, render_dataset
@@ -131,7 +140,7 @@ def run_recipe(recipe: dict[str, Any], out: str | None = None, progress: bool = 
     render = recipe.get("render")
     render_options = stage_options(RenderOptions, render, "render") if render else None
     if render_options is not None:
-        timed("render", lambda: render_dataset(path, render_options, progress=progress))
+        timed("render", lambda: render_dataset(path, render_options, progress=progress, ray=ray))
     # label
     label = recipe.get("label")
     if label is not None:
@@ -140,7 +149,7 @@ def run_recipe(recipe: dict[str, Any], out: str | None = None, progress: bool = 
         label_options = stage_options(LabelOptions, label, "label")
         if render_options is None or render_options.stereo == "none":
             label_options = dataclasses.replace(label_options, depth="clean")  # no stereo depth to label
-        timed("label", lambda: label_contacts(path, label_options, progress=progress))
+        timed("label", lambda: label_contacts(path, label_options, progress=progress, ray=ray))
     # tag
     ds = Dataset.open(path)
     tag = recipe.get("tag")

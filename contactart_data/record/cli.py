@@ -8,12 +8,13 @@ from rich.table import Table
 
 from contactart_data.conventions.categories import CATEGORIES
 from contactart_data.record.stage import OPERATORS, RecordOptions, parse_indices, record_dataset
+from contactart_data.scale.cli_options import ray_option, ray_options
 
 _D = RecordOptions()  # the defaults
 
 
 @click.command("record")
-@click.argument("dataset", type=click.Path())
+@click.argument("dataset")
 @click.option("--category", required=True, type=click.Choice(CATEGORIES), help="Object category to record.")
 @click.option("--instances", default="0-7", show_default=True, help="Procedural instance indices: 0-7 or 0,2,5.")
 @click.option("--episodes-per-instance", default=_D.episodes_per_instance, show_default=True,
@@ -32,8 +33,9 @@ _D = RecordOptions()  # the defaults
               help="Store episodes that fail QA (flagged) instead of rejecting them.")
 @click.option("--max-attempts", default=_D.max_attempts, show_default=True, type=click.IntRange(min=1),
               help="Tries per episode (next seed each time) before it counts as rejected.")
+@ray_option
 def record(dataset, category, instances, episodes_per_instance, operator, input_path, assets_dir, seed, fps,
-           sim_hz, workers, keep_failed, max_attempts) -> None:
+           sim_hz, workers, keep_failed, max_attempts, ray_address) -> None:
     """Record simulated hand-object episodes into DATASET (created if missing). Re-running resumes.
 
     \b
@@ -43,6 +45,7 @@ def record(dataset, category, instances, episodes_per_instance, operator, input_
       contactart record data/demo --category microwave --operator trajectory --input wave.npz
       contactart record data/demo --category microwave --operator video --input hand.mp4 --instances 0
       contactart record data/pm --category laptop --assets assets/partnet
+      contactart record s3://bucket/demo --category laptop --ray auto
     """
     if input_path is not None and input_path.isdigit() and operator == "video":
         input_path = int(input_path)  # a camera index for live capture
@@ -50,7 +53,8 @@ def record(dataset, category, instances, episodes_per_instance, operator, input_
         episodes_per_instance=episodes_per_instance, operator=operator, input=input_path, seed=seed, fps=fps,
         sim_hz=sim_hz, workers=workers, keep_failed=keep_failed, max_attempts=max_attempts,
     )
-    summary = record_dataset(dataset, category, options, instances=parse_indices(instances), assets_dir=assets_dir)
+    summary = record_dataset(dataset, category, options, instances=parse_indices(instances), assets_dir=assets_dir,
+                             ray=ray_options(ray_address))
     table = Table(title=f"record {category} -> {dataset}", show_header=False)
     table.add_row("episodes planned", str(summary.planned))
     table.add_row("already present (skipped)", str(summary.skipped))

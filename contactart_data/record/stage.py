@@ -19,7 +19,8 @@ from contactart_data.conventions.seeds import stable_seed
 from contactart_data.errors import ContactArtError
 from contactart_data.record.episode import RecordedEpisode, record_episode
 from contactart_data.record.trajectory import Trajectory, load_trajectory
-from contactart_data.store import SCHEMA_VERSION, Dataset
+from contactart_data.scale import RayOptions, connect, run_units
+from contactart_data.store import SCHEMA_VERSION, Dataset, dataset_exists
 
 OPERATORS = ("scripted", "trajectory", "video")
 
@@ -169,10 +170,12 @@ def record_dataset(
     instances: list[int] | None = None,
     assets_dir: str | None = None,
     progress: bool = True,
+    ray: RayOptions | None = None,
 ) -> RecordSummary:
     """Record episodes of one category into the dataset at `path` (created if missing); resumes.
 
-    Records on procedural `instances` (indices, default [0]) or on the asset folders under `assets_dir`."""
+    Records on procedural `instances` (indices, default [0]) or on the asset folders under `assets_dir`. With
+    `ray`, each episode is a Ray task on that cluster, committed in the local order (contactart_data/scale/)."""
     from contactart_data.hand import hand_model_identity, load_hand_model_for
 
     o = (options or RecordOptions()).check()
@@ -180,7 +183,7 @@ def record_dataset(
     trajectory = None
     if o.operator == "trajectory":
         trajectory = _mano_trajectory(load_trajectory(o.input))
-    ds = Dataset.open(path) if Path(path).exists() else Dataset.create(path)
+    ds = Dataset.open(path) if dataset_exists(path) else Dataset.create(path)
     if category not in ds.categories:
         raise ContactArtError(f"dataset {path} was created for {ds.categories}, not {category!r}")
     model = load_hand_model_for(ds.hand_model, where=str(path))
@@ -209,9 +212,37 @@ def record_dataset(
                                    int(ds.attrs.get("schema_version", SCHEMA_VERSION)))
                 tasks.append((task, asset_id, folder, meta))
         summary.planned = len(tasks) + summary.skipped
-        _run(ds, tasks, summary, o.workers, o.keep_failed, progress)
+        _run(ds, tasks, summary, o.workers, o.keep_failed, progress, ray)
     summary.wall_seconds = time.perf_counter() - start
     return summary
+
+
+def _run_on_ray(ds: Dataset, tasks, options: RayOptions, keep_failed: bool, count) -> None:
+    from contactart_data.store.dataset import pack_folder
+
+    ray = connect(options)
+    blobs: dict[str, tuple[str, object]] = {}  # asset id -> (sha256, object ref of its packed folder)
+    units, items = [], {}
+    for item in tasks:
+        task, asset_id, folder, _meta = item
+        if asset_id not in blobs:
+            blob = pack_folder(Path(folder))
+            blobs[asset_id] = (hashlib.sha256(blob).hexdigest(), ray.put(blob))
+        units.append((task, *blobs[asset_id]))
+        items[task.episode_id] = item
+
+    def commit(session, fork, done) -> None:
+        (task, _, _), (_, _, _, reasons) = done
+        if reasons and not keep_failed:
+            return  # rejected: nothing to commit
+        _, asset_id, folder, meta = items[task.episode_id]
+        with ds.write(f"record {task.episode_id}", session=session) as batch:
+            batch.merge(fork)
+            batch.rebase_to_tip()  # an earlier commit of this run may have stored the asset already
+            batch.add_asset(asset_id, folder, meta)
+
+    for _unit, result in run_units(ds, units, record_unit, (keep_failed,), options, commit):
+        count(*result)
 
 
 def video_input_attrs(source: str | os.PathLike | int) -> dict[str, str]:
@@ -237,25 +268,62 @@ def _mano_trajectory(trajectory: Trajectory) -> Trajectory:
                       fit.shape.astype("float32") if fit.shape.ndim == 1 else None, None, trajectory.frame)
 
 
-def _run(ds: Dataset, tasks, summary: RecordSummary, workers: int, keep_failed: bool, progress: bool) -> None:
+def _asset_cache(digest: str, blob: bytes) -> Path:
+    """A worker's unpacked copy of an asset sent as a packed folder (pack_folder), one per content hash."""
+    import io
+    import shutil
+    import tarfile
+
+    root = Path(tempfile.gettempdir()) / f"contactart-ray-assets-{os.getuid()}"
+    out = root / digest
+    if (out / ".complete").is_file():
+        return out
+    tmp = root / f".{digest}.{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    with tarfile.open(fileobj=io.BytesIO(blob), mode="r") as tar:
+        tar.extractall(tmp, filter="data")
+    (tmp / ".complete").write_text(digest)
+    try:
+        tmp.rename(out)
+    except OSError:  # another worker process of this machine unpacked it first
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def record_unit(url: str, fork, unit: tuple[EpisodeTask, str, object], keep_failed: bool):
+    """A Ray task (scale/ray_pipeline.py): record one episode on the asset sent with it (a packed folder: workers
+    need no shared disk) and write it into the fork when it is kept; returns the fork and
+    (attempts, failures, sim seconds, QA reasons)."""
+    import dataclasses
+
+    import ray
+
+    task, digest, blob = unit
+    folder = _asset_cache(digest, ray.get(blob) if isinstance(blob, ray.ObjectRef) else blob)
+    episode, attempts, failures = run_task(dataclasses.replace(task, asset_dir=str(folder)))
+    if not episode.reasons or keep_failed:
+        from contactart_data.store import WriteBatch
+
+        WriteBatch(Dataset.on_session(url, fork), fork).add_episode(task.episode_id, episode.attrs, episode.arrays)
+    return fork, (attempts, failures, episode.sim_seconds, list(episode.reasons))
+
+
+def _run(ds: Dataset, tasks, summary: RecordSummary, workers: int, keep_failed: bool, progress: bool,
+         ray: RayOptions | None = None) -> None:
     columns = [TextColumn("[bold]record"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                TextColumn("{task.fields[status]}")]
     with Progress(*columns, disable=not progress, transient=False) as bar:
         job = bar.add_task("record", total=len(tasks), status="")
 
-        def done(item, result) -> None:
-            task, asset_id, folder, meta = item
-            episode, attempts, failures = result
+        def count(attempts: int, failures: Counter, sim_seconds: float, reasons: list[str]) -> bool:
             summary.attempts += attempts
             summary.reasons.update(failures)
-            summary.sim_seconds += episode.sim_seconds
-            keep = not episode.reasons or keep_failed
+            summary.sim_seconds += sim_seconds
+            keep = not reasons or keep_failed
             if keep:
-                with ds.write(f"record {task.episode_id}") as batch:
-                    batch.add_asset(asset_id, folder, meta)
-                    batch.add_episode(task.episode_id, episode.attrs, episode.arrays)
                 summary.written += 1
-                if episode.reasons:
+                if reasons:
                     summary.kept_failed += 1
                 else:
                     summary.passed += 1
@@ -264,8 +332,21 @@ def _run(ds: Dataset, tasks, summary: RecordSummary, workers: int, keep_failed: 
             rtf = summary.sim_seconds / max(time.perf_counter() - t0, 1e-9)
             bar.update(job, advance=1, status=f"passed {summary.passed}  rejected {summary.rejected}  "
                                              f"kept-failed {summary.kept_failed}  RTF {rtf:.2f}")
+            return keep
+
+        def done(item, result) -> None:
+            task, asset_id, folder, meta = item
+            episode, attempts, failures = result
+            if not episode.reasons or keep_failed:
+                with ds.write(f"record {task.episode_id}") as batch:
+                    batch.add_asset(asset_id, folder, meta)
+                    batch.add_episode(task.episode_id, episode.attrs, episode.arrays)
+            count(attempts, failures, episode.sim_seconds, list(episode.reasons))
 
         t0 = time.perf_counter()
+        if ray is not None:
+            _run_on_ray(ds, tasks, ray, keep_failed, count)
+            return
         if workers <= 1:
             for item in tasks:
                 done(item, run_task(item[0]))

@@ -5,10 +5,11 @@ from __future__ import annotations
 import click
 
 from contactart_data.render.stage import RenderOptions, render_dataset
+from contactart_data.scale.cli_options import ray_option, ray_options
 
 
 @click.command("render")
-@click.argument("dataset", type=click.Path(file_okay=False))
+@click.argument("dataset")
 @click.option(
     "--views", default=RenderOptions.views, show_default=True, help="Views per episode; only the missing ones are rendered."
 )
@@ -44,6 +45,7 @@ from contactart_data.render.stage import RenderOptions, render_dataset
 @click.option(
     "--workers", default=1, show_default=True, help="Worker processes (one renderer each, one per episode)."
 )
+@ray_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def render(
     dataset: str,
@@ -60,6 +62,7 @@ def render(
     seed: int,
     no_randomise: bool,
     workers: int,
+    ray_address: str | None,
     quiet: bool,
 ) -> None:
     """Render RGB, depth, part segmentation and D415 stereo depth of stored episodes into DATASET.
@@ -74,6 +77,7 @@ def render(
       contactart render data/demo --views 8                      # adds views 4..7
       contactart render data/demo --episodes 'laptop-*' --cameras egocentric --stereo none
       contactart render data/demo --cameras cams.json --save-ir --workers 2
+      contactart render s3://bucket/demo --ray auto              # one Ray task per episode
     """
     options = RenderOptions(
         views=views,
@@ -88,7 +92,8 @@ def render(
         stereo_width=stereo_width,
         stereo_matcher=stereo_matcher,
     ).check()
-    summary = render_dataset(dataset, options, episodes=episodes, workers=workers, progress=not quiet)
+    summary = render_dataset(dataset, options, episodes=episodes, workers=workers, progress=not quiet,
+                             ray=ray_options(ray_address))
     click.echo(
         f"rendered {summary.views_added} views ({summary.frames_rendered} frame-views) of {summary.episodes} episodes "
         f"in {summary.seconds:.1f} s; {summary.views_kept} views were already there"

@@ -25,6 +25,7 @@ from contactart_data.errors import ContactArtError, MissingArrayError
 from contactart_data.render.cameras import PRESETS, Camera, sample_cameras
 from contactart_data.render.scene import SHADERS, EpisodeScene, label_map
 from contactart_data.render.stereo import MATCHERS, StereoConfig, d415
+from contactart_data.scale import RayOptions, run_units
 
 STEREO_MODELS = ("d415", "none")
 
@@ -252,8 +253,11 @@ def render_dataset(
     workers: int = 1,
     progress: bool = True,
     work_dir: str | Path | None = None,
+    ray: RayOptions | None = None,
 ) -> RenderSummary:
-    """Render the missing views of the selected episodes; one commit per episode (its batch of new views)."""
+    """Render the missing views of the selected episodes; one commit per episode (its batch of new views).
+
+    With `ray`, each episode is a Ray task on that cluster (contactart_data/scale/), committed in episode order."""
     from contactart_data.store import Dataset
 
     options.check()
@@ -272,7 +276,16 @@ def render_dataset(
         work = Path(work_dir) if work_dir is not None else Path(tmp)
         bar = _Progress(total, progress)
         with bar:
-            if workers <= 1 or len(todo) <= 1:
+            if ray is not None:
+                def commit(session, fork, done) -> None:
+                    (eid, miss, _), _added = done
+                    with ds.write(_render_message(eid, miss, options), session=session) as batch:
+                        batch.merge(fork)
+
+                for (eid, miss, n), added in run_units(ds, todo, render_unit, (options,), ray, commit):
+                    summary.per_episode[eid] = added
+                    bar.advance(len(miss) * n)
+            elif workers <= 1 or len(todo) <= 1:
                 jobs = [(eid, miss) for eid, miss, _ in todo]
                 summary.per_episode.update(_render_episodes(str(ds.path), jobs, options, work, bar.advance))
             else:
@@ -291,6 +304,26 @@ def render_dataset(
     summary.frames_rendered = total
     summary.seconds = time.perf_counter() - start
     return summary
+
+
+def _render_message(eid: str, views: list[int], options: RenderOptions) -> str:
+    return f"render {eid}: views {','.join(map(str, views))} ({options.width}x{options.height})"
+
+
+def render_unit(url: str, fork, unit: tuple[str, list[int], int], options: RenderOptions):
+    """A Ray task (scale/ray_pipeline.py): render one episode's missing views into the fork; returns the fork and
+    the view names added."""
+    from contactart_data.store import Dataset, WriteBatch
+
+    eid, views, _ = unit
+    ds = Dataset.on_session(url, fork)
+    batch = WriteBatch(ds, fork)
+    added = []
+    with tempfile.TemporaryDirectory(prefix="contactart-render-") as work:
+        for name, attrs, arrays in render_episode(ds, eid, views, options, work):
+            if batch.add_view(eid, name, attrs, arrays):
+                added.append(name)
+    return fork, added
 
 
 def _worker(job) -> list[str]:
@@ -319,7 +352,7 @@ def _render_episodes(
     with ThreadPoolExecutor(1, thread_name_prefix="view-writer") as writer:
         try:
             for eid, views in jobs:
-                message = f"render {eid}: views {','.join(map(str, views))} ({options.width}x{options.height})"
+                message = _render_message(eid, views, options)
                 scope = ds.write(message)
                 batch = scope.__enter__()
                 writes: list[tuple[str, Future]] = []

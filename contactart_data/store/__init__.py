@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from contactart_data.store.dataset import Dataset, EpisodeReader, Version, WriteBatch
+from contactart_data.store.location import S3Location, dataset_exists, is_s3, parse_location
 from contactart_data.store.schema import SCHEMA_VERSION, ArraySpec, group_specs
 from contactart_data.store.validate import problems, validate
 
@@ -11,9 +12,13 @@ __all__ = [
     "ArraySpec",
     "Dataset",
     "EpisodeReader",
+    "S3Location",
     "Version",
     "WriteBatch",
+    "dataset_exists",
     "group_specs",
+    "is_s3",
+    "parse_location",
     "problems",
     "validate",
 ]

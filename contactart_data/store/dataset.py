@@ -40,6 +40,7 @@ from contactart_data.conventions.splits import (
     splits_attr,
 )
 from contactart_data.errors import ContactArtError, MissingArrayError, SchemaError, StoreError
+from contactart_data.store.location import Location, S3Location, parse_location
 from contactart_data.store.schema import (
     SCHEMA_VERSION,
     ArraySpec,
@@ -197,17 +198,21 @@ def storage_failure(exc: BaseException) -> str | None:
     return None
 
 
-def _disk_used(path: Path) -> int:
+def _disk_used(path: Location) -> int:
     """Bytes used on the file system holding `path` (one statvfs call: walking a large store per write would
     cost ~1 s at 50k files). The delta over a write also counts other processes' writes to that file system
-    meanwhile, which only makes the free-space estimate more cautious."""
-    return shutil.disk_usage(path).used
+    meanwhile, which only makes the free-space estimate more cautious. 0 for S3."""
+    return 0 if isinstance(path, S3Location) else shutil.disk_usage(path).used
 
 
 @contextlib.contextmanager
-def writers_lock(path: Path, exclusive: bool) -> Iterator[None]:
+def writers_lock(path: Location, exclusive: bool) -> Iterator[None]:
     """Shared by every open write batch; exclusive for garbage collection, which then refuses at once (StoreError)
-    rather than wait while a batch is open."""
+    rather than wait while a batch is open. On S3 there is no lock to take: `collect_garbage` keeps every object
+    younger than S3_GC_GRACE there instead."""
+    if isinstance(path, S3Location):
+        yield
+        return
     with open(Path(path) / WRITERS_LOCK, "a+") as fh:
         try:
             fcntl.flock(fh, (fcntl.LOCK_EX | fcntl.LOCK_NB) if exclusive else fcntl.LOCK_SH)
@@ -220,23 +225,41 @@ def writers_lock(path: Path, exclusive: bool) -> Iterator[None]:
 
 
 class _CommitLock:
-    """Serialises commits: icechunk's local file system storage is not safe for concurrent commits."""
+    """Serialises commits: icechunk's local file system storage is not safe for concurrent commits. Its S3
+    storage is (branch refs are written with conditional puts), so on S3 this is no lock."""
 
-    def __init__(self, path: Path):
-        self.path = path / LOCK_NAME
+    def __init__(self, path: Location):
+        self.path = None if isinstance(path, S3Location) else path / LOCK_NAME
 
     def __enter__(self):
-        self._fh = open(self.path, "a+")
-        fcntl.flock(self._fh, fcntl.LOCK_EX)
+        if self.path is not None:
+            self._fh = open(self.path, "a+")
+            fcntl.flock(self._fh, fcntl.LOCK_EX)
         return self
 
     def __exit__(self, *exc):
-        fcntl.flock(self._fh, fcntl.LOCK_UN)
-        self._fh.close()
+        if self.path is not None:
+            fcntl.flock(self._fh, fcntl.LOCK_UN)
+            self._fh.close()
 
 
-def _open_repo(path: Path) -> icechunk.Repository:
+def s3_failure(location: Location, exc: BaseException) -> StoreError | None:
+    """The one-line StoreError for an icechunk error about S3 access (credentials, bucket, endpoint), or None."""
+    why = location.failure(exc) if isinstance(location, S3Location) else None
+    return StoreError(why) if why else None
+
+
+def _open_repo(path: Location) -> icechunk.Repository:
     _configure_engines()
+    if isinstance(path, S3Location):
+        path.check_reachable()
+        try:
+            storage = path.storage()
+            if not icechunk.Repository.exists(storage):
+                raise StoreError(f"no dataset at {path}: create one with `contactart init {path}`")
+            return icechunk.Repository.open(storage)
+        except icechunk.IcechunkError as exc:
+            raise (s3_failure(path, exc) or StoreError(f"corrupt dataset at {path}: {_first_line(exc)}")) from None
     if not path.exists():
         raise StoreError(f"no dataset at {path}: create one with `contactart init {path}`")
     if not (path / "config.yaml").is_file() and not (path / "refs").is_dir():
@@ -481,7 +504,8 @@ class Dataset:
     """A contactart dataset opened at one version; `write()` appends episodes as one atomic commit."""
 
     def __init__(
-        self, path: Path, repo: icechunk.Repository, session: icechunk.Session, ref: str, check: bool = True
+        self, path: Location, repo: icechunk.Repository | None, session: icechunk.Session, ref: str,
+        check: bool = True,
     ):
         self._largest_write = 0  # bytes, the largest write of this process (check_free_space)
         self.path = path
@@ -503,10 +527,13 @@ class Dataset:
         split_seed: int = 0,
         description: str = "",
     ) -> Dataset:
-        """Create an empty dataset at `path` (which must not exist or be an empty folder)."""
-        path = Path(path)
+        """Create an empty dataset at `path` (which must not exist or be an empty folder), or at an S3 URL
+        (`s3://bucket/prefix`, where no dataset may exist yet)."""
+        path = parse_location(path)
         for c in categories:
             check_category(c, StoreError)
+        if isinstance(path, S3Location):
+            return cls._create_s3(path, list(categories), split_seed, description)
         if path.exists() and (not path.is_dir() or any(path.iterdir())):
             raise StoreError(f"{path} already exists and is not empty")
         tmp = path.with_name(f".{path.name}.creating-{os.getpid()}")
@@ -514,15 +541,7 @@ class Dataset:
         shutil.rmtree(tmp, ignore_errors=True)
         try:
             repo = icechunk.Repository.create(icechunk.local_filesystem_storage(str(tmp)))
-            session = repo.writable_session(BRANCH)
-            root = zarr.open_group(session.store, mode="w")
-            attrs = default_root_attrs(list(categories), split_seed, description)
-            attrs["created_with"] = _software()
-            check_attrs(attrs, "root_attrs.schema.json", "/")
-            root.attrs.update(attrs)
-            root.create_group("episodes")
-            root.create_group("assets")
-            session.commit("create dataset")
+            _init_root(repo, list(categories), split_seed, description)
             if path.exists():
                 path.rmdir()
             tmp.rename(path)
@@ -532,9 +551,26 @@ class Dataset:
         return cls.open(path)
 
     @classmethod
-    def open(cls, path: str | os.PathLike, at: str | None = None, check_schema: bool = True) -> Dataset:
-        """Open a dataset read-only at a tag, branch or snapshot id (default: the latest commit)."""
-        path = Path(path)
+    def _create_s3(cls, location: S3Location, categories: list[str], split_seed: int, description: str) -> Dataset:
+        _configure_engines()
+        location.check_reachable()
+        try:
+            storage = location.storage()
+            if icechunk.Repository.exists(storage):
+                raise StoreError(f"{location} already holds a dataset")
+            repo = icechunk.Repository.create(storage)
+            # The repository exists from here; until the root commit lands, `open` calls it a dataset without
+            # a root (a re-run of init then refuses: remove the prefix and try again).
+            _init_root(repo, categories, split_seed, description)
+        except icechunk.IcechunkError as exc:
+            raise (s3_failure(location, exc) or StoreError(f"creating {location} failed: {_first_line(exc)}")) from None
+        return cls.open(location)
+
+    @classmethod
+    def open(cls, path: str | os.PathLike | S3Location, at: str | None = None, check_schema: bool = True) -> Dataset:
+        """Open a dataset read-only at a tag, branch or snapshot id (default: the latest commit); `path` is a
+        folder or an S3 URL (`s3://bucket/prefix`)."""
+        path = parse_location(path)
         repo = _open_repo(path)
         try:
             if at is None or at == BRANCH:
@@ -552,7 +588,7 @@ class Dataset:
                         f"(list them with `contactart log {path}`)"
                     ) from None
         except icechunk.IcechunkError as exc:
-            raise StoreError(f"corrupt dataset at {path}: {_first_line(exc)}") from exc
+            raise (s3_failure(path, exc) or StoreError(f"corrupt dataset at {path}: {_first_line(exc)}")) from exc
         try:
             return cls(path, repo, session, ref, check=check_schema)
         except (KeyError, FileNotFoundError, zarr.errors.GroupNotFoundError) as exc:
@@ -567,6 +603,16 @@ class Dataset:
                 f"{self.path} has schema_version {version}, newer than this contactart_data "
                 f"{__version__} reads ({SCHEMA_VERSION}); upgrade contactart_data"
             )
+
+    @classmethod
+    def on_session(cls, path: str | os.PathLike | S3Location, session: icechunk.Session) -> Dataset:
+        """The dataset as a session sees it: a worker's fork (contactart_data/scale/) reads the snapshot it was
+        forked from, and a `WriteBatch(ds, session)` over it writes into the fork; only the driver commits."""
+        return cls(parse_location(path), None, session, session.snapshot_id)
+
+    def writable_session(self) -> icechunk.Session:
+        """A new writable session at the branch tip, to fork for workers and later pass to `write(session=)`."""
+        return self._repo.writable_session(BRANCH)
 
     def __reduce__(self):
         # Reopen by path and snapshot in the unpickling process: no handle crosses a process boundary.
@@ -678,7 +724,11 @@ class Dataset:
         ]
 
     def size_bytes(self) -> int:
-        """Bytes on disk of the whole repository, all versions included."""
+        """Bytes on disk (or in the bucket, under the prefix) of the whole repository, all versions included."""
+        if isinstance(self.path, S3Location):
+            from contactart_data.store import s3objects
+
+            return s3objects.prefix_bytes(self.path)
         return sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
 
     def version_bytes(self) -> int:
@@ -733,13 +783,24 @@ class Dataset:
                 # icechunk 1.1 tags carry no message; keep it beside the repository, keyed by the tag.
                 notes = self.tag_messages()
                 notes[name] = message
-                tmp = self.path / f"{TAG_NOTES}.tmp"
-                tmp.write_text(json.dumps(notes, indent=1, sort_keys=True))
-                tmp.replace(self.path / TAG_NOTES)
+                text = json.dumps(notes, indent=1, sort_keys=True)
+                if isinstance(self.path, S3Location):
+                    from contactart_data.store import s3objects
+
+                    s3objects.put_text(self.path, TAG_NOTES, text)
+                else:
+                    tmp = self.path / f"{TAG_NOTES}.tmp"
+                    tmp.write_text(text)
+                    tmp.replace(self.path / TAG_NOTES)
         return snapshot
 
     def tag_messages(self) -> dict[str, str]:
         """Messages given with `tag --message`, by tag name."""
+        if isinstance(self.path, S3Location):
+            from contactart_data.store import s3objects
+
+            text = s3objects.get_text(self.path, TAG_NOTES)
+            return json.loads(text) if text is not None else {}
         path = self.path / TAG_NOTES
         return json.loads(path.read_text()) if path.is_file() else {}
 
@@ -765,20 +826,26 @@ class Dataset:
         self.attrs["hand_model"] = dict(identity)
 
     @contextlib.contextmanager
-    def write(self, message: str) -> Iterator[WriteBatch]:
+    def write(self, message: str, session: icechunk.Session | None = None) -> Iterator[WriteBatch]:
         """Open a batch; everything added in the `with` block becomes visible in one commit, or not at all.
+
+        `session` is a writable session made earlier by `writable_session()`, into which forks written by
+        workers are merged (`WriteBatch.merge`, contactart_data/scale/); default: a new one at the branch tip.
 
         The batch holds the writers' lock shared while it is open: `gc` takes it exclusively, so it never
         deletes the not-yet-committed chunks of a batch in progress (store/integrity.py)."""
         self.check_free_space()
         before = _disk_used(self.path)
         with writers_lock(self.path, exclusive=False):
-            batch = WriteBatch(self, self._repo.writable_session(BRANCH))
+            batch = WriteBatch(self, session if session is not None else self._repo.writable_session(BRANCH))
             try:
                 yield batch
                 batch.commit(message)
             except BaseException as exc:
                 batch.session.discard_changes()
+                failed = s3_failure(self.path, exc)
+                if failed is not None:
+                    raise failed from None
                 why = storage_failure(exc)
                 if why:
                     raise StoreError(
@@ -796,12 +863,27 @@ class Dataset:
         floor = MIN_FREE_BYTES
         if os.environ.get("CONTACTART_MIN_FREE_MB"):  # a smaller (or larger) floor, e.g. for a small disk
             floor = int(float(os.environ["CONTACTART_MIN_FREE_MB"]) * 2**20)
+        if isinstance(self.path, S3Location):
+            return  # object storage has no free space to run out of (a quota shows as a failed commit)
         need = max(floor, self._largest_write) if need is None else int(need)
         free = shutil.disk_usage(self.path).free
         if free < need:
             raise StoreError(
                 f"not enough free space for the next write to {self.path}: {free / 2**20:.1f} MiB free, about "
                 f"{need / 2**20:.1f} MiB needed; stopped before writing, everything committed is intact")
+
+
+def _init_root(repo: icechunk.Repository, categories: list[str], split_seed: int, description: str) -> None:
+    """The first commit of a new dataset: root attributes and the empty `episodes` and `assets` groups."""
+    session = repo.writable_session(BRANCH)
+    root = zarr.open_group(session.store, mode="w")
+    attrs = default_root_attrs(categories, split_seed, description)
+    attrs["created_with"] = _software()
+    check_attrs(attrs, "root_attrs.schema.json", "/")
+    root.attrs.update(attrs)
+    root.create_group("episodes")
+    root.create_group("assets")
+    session.commit("create dataset")
 
 
 def _split_summary(ds: Dataset) -> dict[str, Any]:
@@ -838,6 +920,24 @@ class WriteBatch:
     def has_episode(self, episode_id: str) -> bool:
         """Whether the episode exists at the branch tip this batch started from, or in the batch."""
         return episode_id in self.root["episodes"]
+
+    def merge(self, *forks: icechunk.ForkSession) -> None:
+        """Take in what workers wrote into forks of this batch's session (icechunk's Session.merge)."""
+        if forks:
+            self.session.merge(*forks)
+            self.root = zarr.open_group(self.session.store, mode="r+")
+
+    def rebase_to_tip(self) -> None:
+        """Bring the batch's changes onto the branch tip now (before adding what may have been added meanwhile,
+        such as an asset another episode's commit stored)."""
+        if self.dataset._repo.lookup_branch(BRANCH) != self.session.snapshot_id:
+            try:
+                self.session.rebase(icechunk.ConflictDetector())
+            except icechunk.RebaseFailedError as exc:
+                raise StoreError(
+                    f"another writer added the same episodes meanwhile ({_first_line(exc)}); re-run to resume"
+                ) from exc
+            self.root = zarr.open_group(self.session.store, mode="r+")
 
     def replace_root_attrs(self, attrs: dict[str, Any]) -> None:
         """Replace the root attributes as a whole (a store rebuilt from an export: interop/hdf5.py), after checking

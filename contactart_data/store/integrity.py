@@ -17,6 +17,7 @@ import icechunk
 import zarr
 
 from contactart_data.store.dataset import _DECODE_ERRORS, Dataset, bad_chunks, writers_lock
+from contactart_data.store.location import S3Location
 
 
 @dataclass(frozen=True)
@@ -128,8 +129,9 @@ class GCReport:
     dry_run: bool = False
 
 
-def _disk_bytes(path: os.PathLike) -> int:
-    return sum(f.stat().st_size for f in os.scandir(path) if f.is_file()) if os.path.isdir(path) else 0
+# On S3 no lock tells gc that a batch is open (store/dataset.py writers_lock): objects younger than this are
+# kept, so a worker's uncommitted fork (a view renders in minutes) is never collected under it.
+S3_GC_GRACE = timedelta(hours=24)
 
 
 def collect_garbage(
@@ -140,7 +142,8 @@ def collect_garbage(
 
     `expire_older_than_days` first expires snapshots older than that many days (icechunk's expire_snapshots:
     their history goes; the data a branch or tag points at stays); tagged versions are never expired, and
-    expired tags or branches are never deleted. Without it, no snapshot is expired, so every version stays."""
+    expired tags or branches are never deleted. Without it, no snapshot is expired, so every version stays.
+    On S3, objects younger than S3_GC_GRACE stay (no lock there says whether a writer is mid-batch)."""
     ds = Dataset.open(path)
     repo = ds._repo
     expired = 0
@@ -150,7 +153,11 @@ def collect_garbage(
         if expire_older_than_days is not None and not dry_run:
             cutoff = datetime.now(UTC) - timedelta(days=float(expire_older_than_days))
             expired = len(repo.expire_snapshots(cutoff, delete_expired_branches=False, delete_expired_tags=False))
-        summary = repo.garbage_collect(datetime.now(UTC) + timedelta(seconds=1), dry_run=dry_run)
+        if isinstance(ds.path, S3Location):
+            older_than = datetime.now(UTC) - S3_GC_GRACE
+        else:
+            older_than = datetime.now(UTC) + timedelta(seconds=1)
+        summary = repo.garbage_collect(older_than, dry_run=dry_run)
     return GCReport(
         chunks_deleted=int(summary.chunks_deleted),
         manifests_deleted=int(summary.manifests_deleted),

@@ -14,7 +14,7 @@ from contactart_data.assets import read_urdf
 from contactart_data.assets.mesh import link_mesh
 from contactart_data.conventions.nocs import BOX_EDGES, box_corners
 from contactart_data.errors import ContactArtError
-from contactart_data.store import Dataset
+from contactart_data.store import Dataset, parse_location
 
 PART_COLOURS = np.array(
     [[200, 200, 200], [230, 120, 60], [70, 150, 230], [90, 200, 120], [220, 80, 160], [240, 200, 60],
@@ -172,7 +172,7 @@ def view_episode(
     ds = Dataset.open(path, at=at)
     if not ds.has_episode(episode_id):
         raise ContactArtError(f"no episode {episode_id!r} in {path}; list them with `contactart info {path} --json`")
-    rec = rr.RecordingStream("contactart", recording_id=f"{Path(path).name}/{episode_id}")
+    rec = rr.RecordingStream("contactart", recording_id=f"{parse_location(path).name}/{episode_id}")
     if spawn or serve:
         if spawn:
             rec.spawn()

@@ -1,0 +1,264 @@
+"""Scale-out benchmark: render + label frame-views/s on 1 and 2 Ray workers into S3, against the local stage.
+
+    .venv/bin/python benchmarks/scale_bench.py [--episodes 4 --views 2 --width 320 --height 240]
+        [--stereo-width 424] [--fps 5] [--noop-tasks 40] [--forks 100]
+
+In one run, on one machine, it starts a SeaweedFS S3 server and Ray heads on loopback (tests/scale_fixtures.py),
+records the same episodes into each target (not timed), and times `render` then `label-contacts` (library calls,
+progress off) three ways:
+
+- local, pinned: the single-process stage into a folder, in a child process pinned to one CPU (the baseline:
+  what one core does; unpinned, its writer thread compresses on the second core while the renderer runs);
+- local, unpinned: the same in this process, for reference;
+- ray-1 / ray-2: `--ray` with a head of 1 and of 2 CPUs, into s3://.
+
+Every configuration runs with LP_NUM_THREADS=1 (lavapipe's rasteriser threads) and one OpenCV/BLAS thread, so
+one worker is one core: otherwise the single-process baseline already spreads its rasterising over both cores,
+and "2 workers" measures lavapipe's threading instead of the scale-out. The parallel efficiency is
+rate(ray-n) / (n x rate(local, pinned)). The busy CPU of the whole machine (every process, the S3 server's and
+Ray's daemons included) is reported per frame-view beside each figure.
+
+The per-task overhead is measured separately: `--noop-tasks` tasks that only return their fork, through the same
+pipeline (scheduling + fork + merge + commit), and `--forks` forks merged and committed at once (the merge and
+commit cost at >= 100 concurrent forks, docs/scale.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+ONE_THREAD = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def noop_unit(url: str, fork, unit, payload: int):
+    """A task that writes one tiny group into its fork: the pipeline's cost without the work."""
+    import numpy as np
+    import zarr
+
+    g = zarr.open_group(fork.store, mode="r+").create_group(f"episodes/noop-{unit:04d}")
+    g.create_array("x", shape=(payload,), dtype="u1", chunks=(payload,))[:] = np.zeros(payload, "u1")
+    return fork, unit
+
+
+def warm_renderer(seconds_apart: float = 0.0) -> tuple[int, float]:
+    """This process's renderer and its first frame (6-25 s with lavapipe, once per process); (pid, seconds)."""
+    from contactart_data.render.stereo_eval import box_scene, rgb_camera
+
+    start = time.perf_counter()
+    scene, _ = box_scene()
+    _, cam, _, _ = rgb_camera(scene, 64, 48)
+    scene.update_render()
+    cam.take_picture()
+    cam.get_picture("Color")
+    time.sleep(seconds_apart)  # hold the worker so the next warm-up task lands on another one
+    return os.getpid(), time.perf_counter() - start
+
+
+def _warm_workers(n: int) -> str:
+    import ray
+
+    remote = ray.remote(num_cpus=1)(warm_renderer)
+    results = ray.get([remote.remote(2.0) for _ in range(n)])
+    pids = {pid for pid, _ in results}
+    return f"{len(pids)} worker(s) warmed, {statistics.median(t for _, t in results) - 2.0:.1f} s each"
+
+
+def _record(url: str, categories: list[str], instances: int, fps: float) -> None:
+    from contactart_data.record.stage import RecordOptions, record_dataset
+    from contactart_data.store import Dataset
+
+    Dataset.create(url, categories=categories)
+    for category in categories:
+        record_dataset(url, category, RecordOptions(episodes_per_instance=1, fps=fps),
+                       instances=list(range(instances)), progress=False)
+
+
+class _Cpu:
+    """Busy CPU-seconds of the whole machine (every process: workers, driver, S3 server, Ray's daemons)."""
+
+    def __enter__(self):
+        import psutil
+
+        self._t0, self._c0 = time.perf_counter(), psutil.cpu_times()
+        return self
+
+    def __exit__(self, *exc):
+        import psutil
+
+        c1 = psutil.cpu_times()
+        self.busy = sum(getattr(c1, f) - getattr(self._c0, f) for f in ("user", "system", "nice", "irq", "softirq"))
+        self.cores = self.busy / (time.perf_counter() - self._t0)
+
+
+def _local_pinned(args, folder: Path) -> dict:
+    """The local stage in a child process pinned to one CPU (every thread: icechunk's and OpenCV's included)."""
+    import json
+    import subprocess
+
+    cpu = sorted(os.sched_getaffinity(0))[0]
+    cmd = ["taskset", "-c", str(cpu), sys.executable, __file__, "--local-only", str(folder / "pinned"),
+           "--episodes", str(args.episodes), "--views", str(args.views), "--width", str(args.width), "--height",
+           str(args.height), "--stereo-width", str(args.stereo_width), "--fps", str(args.fps)]
+    res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **ONE_THREAD}, check=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _render_label(url: str, args, ray_options) -> tuple[float, int]:
+    from contactart_data.label import LabelOptions, label_contacts
+    from contactart_data.render.stage import RenderOptions, render_dataset
+
+    render = RenderOptions(views=args.views, width=args.width, height=args.height, stereo="d415",
+                           stereo_width=args.stereo_width)
+    start = time.perf_counter()
+    summary = render_dataset(url, render, progress=False, ray=ray_options)
+    label_contacts(url, LabelOptions(points=1024, depth="stereo", surface_samples=4096), progress=False,
+                   ray=ray_options)
+    return time.perf_counter() - start, summary.frames_rendered
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the benchmark and print its table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=8, help="episodes (laptop and microwave, half each)")
+    parser.add_argument("--views", type=int, default=2)
+    parser.add_argument("--width", type=int, default=320)
+    parser.add_argument("--height", type=int, default=240)
+    parser.add_argument("--stereo-width", type=int, default=424)
+    parser.add_argument("--fps", type=float, default=5.0)
+    parser.add_argument("--noop-tasks", type=int, default=40)
+    parser.add_argument("--forks", type=int, default=100)
+    parser.add_argument("--workers", default="1,2", help="Ray head sizes (CPUs) to measure")
+    parser.add_argument("--targets", default="s3", help="s3, folder or s3,folder: where the Ray runs write")
+    parser.add_argument("--local-only", default=None, metavar="FOLDER", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.local_only:  # the pinned baseline's child process: print its figures as one JSON line
+        import json
+
+        os.environ.update(ONE_THREAD)
+        categories = ["laptop", "microwave"]
+        _record(args.local_only, categories, max(1, args.episodes // 2), args.fps)
+        warm_renderer()
+        seconds, frame_views = _render_label(args.local_only, args, None)
+        print(json.dumps({"seconds": seconds, "frame_views": frame_views}))
+        return
+    os.environ.update(ONE_THREAD)
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # before Ray is first imported (it reads it then)
+    sys.path.insert(0, str(REPO / "tests"))
+    import cv2
+    from scale_fixtures import BUCKET, ray_head, seaweedfs
+
+    cv2.setNumThreads(1)
+    token = secrets.token_hex(32)  # one for every head: a driver process keeps the first token it read
+    categories = ["laptop", "microwave"]
+    instances = max(1, args.episodes // len(categories))
+    rows: list[tuple[str, str]] = []
+    tmp = Path(tempfile.mkdtemp(prefix="scale-bench-"))
+    try:
+        with seaweedfs(tmp) as s3:
+            os.environ.update(s3.env)
+            # local baseline
+            local = str(tmp / "local")
+            _record(local, categories, instances, args.fps)
+            _, first = warm_renderer()  # every configuration is timed with its renderers started
+            rows.append(("renderer start-up + first frame, once per process", f"{first:.1f} s (not timed below)"))
+            pinned = _local_pinned(args, tmp)
+            base = pinned["frame_views"] / pinned["seconds"]
+            rows.append(("local stage, 1 process pinned to 1 CPU, folder (the baseline)",
+                         f"{base:.2f} frame-views/s ({pinned['frame_views']} in {pinned['seconds']:.1f} s)"))
+            per_episode = pinned["seconds"] / (instances * len(categories))
+            with _Cpu() as cpu:
+                seconds, frame_views = _render_label(local, args, None)
+            rate = frame_views / seconds
+            rows.append(("local stage, 1 process, unpinned, folder",
+                         f"{rate:.2f} frame-views/s (x{rate / base:.2f}; {cpu.cores:.2f} cores busy, "
+                         f"{cpu.busy / frame_views * 1000:.0f} CPU-ms a frame-view)"))
+            for n, target in ((int(w), t) for w in args.workers.split(",") for t in args.targets.split(",")):
+                url = f"s3://{BUCKET}/bench-ray{n}" if target == "s3" else str(tmp / f"bench-ray{n}")
+                _record(url, categories, instances, args.fps)
+                with ray_head(extra_env=ONE_THREAD, cpus=n, token=token) as head:
+                    os.environ.update(head.env)
+                    from contactart_data.scale import RayOptions, TaskTiming, run_units
+
+                    options = RayOptions(address=head.address)
+                    from contactart_data.scale import connect
+
+                    connect(options)
+                    warmed = _warm_workers(n)
+                    with _Cpu() as cpu:
+                        seconds, frame_views = _render_label(url, args, options)
+                    rate = frame_views / seconds
+                    rows.append((f"ray, {n} worker(s), {target}", f"{rate:.2f} frame-views/s ({frame_views} in {seconds:.1f} s); "
+                                 f"efficiency {rate / (n * base):.2f}; {cpu.cores:.2f} cores busy, "
+                                 f"{cpu.busy / frame_views * 1000:.0f} CPU-ms a frame-view ({warmed})"))
+                    if n == max(int(w) for w in args.workers.split(",")) and target == "s3" and args.noop_tasks:
+                        from contactart_data.store import Dataset
+
+                        ds = Dataset.open(url)
+                        timing = TaskTiming()
+
+                        def commit(session, fork, done, ds=ds) -> None:
+                            with ds.write("noop", session=session) as batch:
+                                batch.merge(fork)
+
+                        start = time.perf_counter()
+                        for _ in run_units(ds, range(args.noop_tasks), noop_unit, (1024,), options, commit, timing):
+                            pass
+                        wall = time.perf_counter() - start
+                        rows.append((f"per-task overhead, {n} workers, s3 ({args.noop_tasks} no-op tasks)",
+                                     f"{wall / args.noop_tasks * 1000:.0f} ms a task end to end; driver: fork "
+                                     f"{timing.fork / timing.units * 1000:.1f} ms, merge + commit "
+                                     f"{timing.merge_commit / timing.units * 1000:.1f} ms"))
+                    import ray
+
+                    ray.shutdown()
+            if args.forks:
+                rows += _fork_rows(tmp, args.forks, BUCKET)
+            rows.append(("per-episode render + label, local, 1 core", f"{per_episode:.1f} s at these settings"))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    width = max(len(k) for k, _ in rows)
+    print(f"scale_bench: {args.episodes} episodes x {args.views} views at {args.width}x{args.height}, D415 stereo "
+          f"{args.stereo_width}, fps {args.fps:g}; load {os.getloadavg()[0]:.2f} at the end")
+    for key, value in rows:
+        print(f"  {key:<{width}}  {value}")
+
+
+def _fork_rows(tmp: Path, n: int, bucket: str) -> list[tuple[str, str]]:
+    """Merge + commit of n forks out at once (each rebased onto the others' commits), folder and S3."""
+    import numpy as np
+    import zarr
+
+    from contactart_data.store import Dataset
+
+    rows = []
+    for where, url in (("folder", str(tmp / "forks")), ("s3", f"s3://{bucket}/forks")):
+        ds = Dataset.create(url, categories=["laptop"])
+        sessions = [ds.writable_session() for _ in range(n)]
+        forks = [s.fork() for s in sessions]
+        for i, f in enumerate(forks):
+            g = zarr.open_group(f.store, mode="r+").create_group(f"episodes/e{i:04d}")
+            g.create_array("x", shape=(16,), dtype="f4", chunks=(16,))[:] = np.full(16, i, "f4")
+        times = []
+        for session, fork in zip(sessions, forks, strict=True):
+            start = time.perf_counter()
+            with ds.write("fork", session=session) as batch:
+                batch.merge(fork)
+            times.append(time.perf_counter() - start)
+        assert len(Dataset.open(url).episode_ids()) == n
+        rows.append((f"merge + commit, {n} concurrent forks, {where}",
+                     f"median {statistics.median(times) * 1000:.1f} ms, last {times[-1] * 1000:.1f} ms, "
+                     f"total {sum(times):.1f} s"))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
