@@ -83,12 +83,25 @@ def _record(url: str, categories: list[str], instances: int, fps: float) -> None
 
 
 class _Cpu:
-    """Busy CPU-seconds of the whole machine (every process: workers, driver, S3 server, Ray's daemons)."""
+    """Busy CPU-seconds of the whole machine (every process: workers, driver, S3 server, Ray's daemons), and of
+    the S3 server's process alone (`server`: its pid)."""
+
+    def __init__(self, server: int | None = None):
+        self.server_pid, self.server = server, 0.0
+
+    @staticmethod
+    def _proc_cpu(pid: int | None) -> float:
+        import psutil
+
+        if pid is None:
+            return 0.0
+        t = psutil.Process(pid).cpu_times()
+        return t.user + t.system
 
     def __enter__(self):
         import psutil
 
-        self._t0, self._c0 = time.perf_counter(), psutil.cpu_times()
+        self._t0, self._c0, self._s0 = time.perf_counter(), psutil.cpu_times(), self._proc_cpu(self.server_pid)
         return self
 
     def __exit__(self, *exc):
@@ -97,6 +110,7 @@ class _Cpu:
         c1 = psutil.cpu_times()
         self.busy = sum(getattr(c1, f) - getattr(self._c0, f) for f in ("user", "system", "nice", "irq", "softirq"))
         self.cores = self.busy / (time.perf_counter() - self._t0)
+        self.server = self._proc_cpu(self.server_pid) - self._s0
 
 
 def _local_pinned(args, folder: Path) -> dict:
@@ -193,12 +207,13 @@ def main(argv: list[str] | None = None) -> None:
 
                     connect(options)
                     warmed = _warm_workers(n)
-                    with _Cpu() as cpu:
+                    with _Cpu(s3.proc.pid if target == "s3" else None) as cpu:
                         seconds, frame_views = _render_label(url, args, options)
                     rate = frame_views / seconds
                     rows.append((f"ray, {n} worker(s), {target}", f"{rate:.2f} frame-views/s ({frame_views} in {seconds:.1f} s); "
                                  f"efficiency {rate / (n * base):.2f}; {cpu.cores:.2f} cores busy, "
-                                 f"{cpu.busy / frame_views * 1000:.0f} CPU-ms a frame-view ({warmed})"))
+                                 f"{cpu.busy / frame_views * 1000:.0f} CPU-ms a frame-view, of which the S3 server "
+                                 f"{cpu.server / frame_views * 1000:.0f} ({warmed})"))
                     if n == max(int(w) for w in args.workers.split(",")) and target == "s3" and args.noop_tasks:
                         from contactart_data.store import Dataset
 

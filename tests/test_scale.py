@@ -276,3 +276,35 @@ def test_hundred_concurrent_forks_merge(cluster, tmp_path, where):
     assert out.episode_ids() == [f"e{i:03d}" for i in range(n)]
     assert [float(out.root[f"episodes/e{i:03d}/x"][0]) for i in range(n)] == [float(i) for i in range(n)]
     assert sum(v.message == "fork" for v in out.log()) == n
+
+
+def test_other_verbs_take_s3_urls(cluster, small_dataset, s3_run, tmp_path):
+    """The verbs around the stages on an S3 dataset: info, validate --deep, log, tag (with a message), view
+    --save, export --to hdf5 and import-hdf5 --into s3:// (a round trip equal to the local store), gc --dry-run."""
+    env = {**_env(cluster), "COLUMNS": "250"}  # rich tables unwrapped
+
+    def cli(*args: str) -> str:
+        res = subprocess.run(CLI + list(args), env=env, capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, (args, res.stdout[-2000:], res.stderr[-2000:])
+        assert SECRET not in res.stdout + res.stderr
+        return res.stdout
+
+    info = cli("info", s3_run)
+    assert s3_run in info and "laptop" in info and "microwave" in info
+    assert f"ok: {s3_run} @ main" in cli("validate", s3_run, "--deep")
+    cli("tag", s3_run, "checked", "--message", "read back over S3")
+    assert "read back over S3" in cli("log", s3_run)
+    from contactart_data.store import Dataset
+
+    first = Dataset.open(s3_run).episode_ids()[0]
+    cli("view", s3_run, "--episode", first, "--save", str(tmp_path / "ep.rrd"))
+    assert (tmp_path / "ep.rrd").stat().st_size > 10_000
+    cli("export", s3_run, "--to", "hdf5", "--out", str(tmp_path / "h5"), "--at", "v1")
+    back = f"s3://{BUCKET}/roundtrip"
+    cli("import-hdf5", *sorted(str(p) for p in (tmp_path / "h5").glob("*.h5")), "--into", back)
+    # the HDF5 round trip of the local store, into a folder, is what the S3 round trip must equal
+    local_back = tmp_path / "local-back"
+    cli("export", str(small_dataset), "--to", "hdf5", "--out", str(tmp_path / "h5-local"), "--at", "v1")
+    cli("import-hdf5", *sorted(str(p) for p in (tmp_path / "h5-local").glob("*.h5")), "--into", str(local_back))
+    assert "identical" in assert_stores_identical(local_back, back)
+    assert cli("gc", s3_run, "--dry-run").startswith("would free")

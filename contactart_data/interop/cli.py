@@ -61,7 +61,7 @@ def import_hdf5_cmd(files: tuple[str, ...], into: str) -> None:
     paths = [Path(f) for f in files]
     if len(paths) == 1 and paths[0].is_dir():
         paths = sorted(paths[0].glob("*.h5"))
-    imported = import_hdf5(paths, Path(into))
+    imported = import_hdf5(paths, into)  # a folder or an s3:// URL (Path() would fold its "//")
     click.echo(f"imported {len(imported)} episode(s) into {into}")
 
 

@@ -54,7 +54,7 @@ import numpy as np
 
 from contactart_data._version import __version__
 from contactart_data.errors import ContactArtError, InteropError
-from contactart_data.store import Dataset, EpisodeReader
+from contactart_data.store import Dataset, EpisodeReader, S3Location, dataset_exists, parse_location
 from contactart_data.store.dataset import pack_folder
 from contactart_data.store.schema import SCHEMA_VERSION, check_attrs
 
@@ -344,12 +344,12 @@ def import_hdf5(files: list[str | os.PathLike], store: str | os.PathLike, messag
     if not files:
         raise InteropError("no HDF5 files to import")
     headers = [read_header(p) for p in files]
-    store = Path(store)
+    store = parse_location(store)  # a folder or an S3 URL
     existing = _existing_dataset(store)
     root = _merged_root(headers, existing, store)
     if existing is None:
         src = headers[0].store_attrs
-        if not store.exists() or (store.is_dir() and not any(store.iterdir())):
+        if _empty(store):
             Dataset.create(store, categories=list(src["categories"]), split_seed=int(src["split_seed"]),
                            description=str(src.get("description", "")))
     ds = Dataset.open(store)
@@ -382,15 +382,22 @@ def _same(a: Any, b: Any) -> bool:
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
 
-def _existing_dataset(store: Path) -> Dataset | None:
+def _empty(store: Path | S3Location) -> bool:
+    """Nothing at `store` yet: no folder (or an empty one), or no repository under the S3 prefix."""
+    if isinstance(store, S3Location):
+        return not dataset_exists(store)
+    return not store.exists() or (store.is_dir() and not any(store.iterdir()))
+
+
+def _existing_dataset(store: Path | S3Location) -> Dataset | None:
     """The dataset at `store` when it holds an episode or an asset (one to resume into), else None."""
-    if not store.exists() or (store.is_dir() and not any(store.iterdir())):
+    if _empty(store):
         return None
     ds = Dataset.open(store)  # StoreError: not a dataset, or a newer schema
     return ds if ds.episode_ids() or ds.asset_ids() else None
 
 
-def _merged_root(headers: list[EpisodeFile], existing: Dataset | None, store: Path) -> dict[str, Any]:
+def _merged_root(headers: list[EpisodeFile], existing: Dataset | None, store: Path | S3Location) -> dict[str, Any]:
     """The root attributes of the imported store: the first file's, with `hand_model` set by any file and the
     `splits` assignments of every file (and of a store resumed into) merged. Files (or a store) of another dataset,
     whose other root attributes differ, are refused."""

@@ -927,15 +927,15 @@ class WriteBatch:
             self.session.merge(*forks)
             self.root = zarr.open_group(self.session.store, mode="r+")
 
-    def rebase_to_tip(self) -> None:
+    def rebase_to_tip(self, what: str = "episodes") -> None:
         """Bring the batch's changes onto the branch tip now (before adding what may have been added meanwhile,
-        such as an asset another episode's commit stored)."""
+        such as an asset another episode's commit stored); `what` names the conflict in its error."""
         if self.dataset._repo.lookup_branch(BRANCH) != self.session.snapshot_id:
             try:
                 self.session.rebase(icechunk.ConflictDetector())
             except icechunk.RebaseFailedError as exc:
                 raise StoreError(
-                    f"another writer added the same episodes meanwhile ({_first_line(exc)}); re-run to resume"
+                    f"another writer added the same {what} meanwhile ({_first_line(exc)}); re-run to resume"
                 ) from exc
             self.root = zarr.open_group(self.session.store, mode="r+")
 
@@ -1051,14 +1051,7 @@ class WriteBatch:
         their parent snapshot conflict on rebase (tried: the second commit failed, "1 conflicts found"), and a
         solver that resolved it would keep one writer's dict. At the tip, under the lock, the attribute read here
         is the newest, and no other commit lands before this one."""
-        repo = self.dataset._repo
-        if repo.lookup_branch(BRANCH) != self.session.snapshot_id:
-            try:
-                self.session.rebase(icechunk.ConflictDetector())
-            except icechunk.RebaseFailedError as exc:
-                raise StoreError(
-                    f"another writer added the same assets meanwhile ({_first_line(exc)}); re-run to resume"
-                ) from exc
+        self.rebase_to_tip("assets")
         root = zarr.open_group(self.session.store, mode="r+")
         attrs = root.attrs.asdict()
         stored = sorted(root["assets"].group_keys())

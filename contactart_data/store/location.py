@@ -135,6 +135,8 @@ def parse_location(path: str | os.PathLike | S3Location) -> Location:
         return path
     if is_s3(path):
         return S3Location.parse(str(path))
+    if str(path).startswith("s3:/"):  # Path("s3://b/p") folds the "//": a URL passed through Path() by mistake
+        raise StoreError(f"{path!s}: an S3 URL that lost a '/' (s3:/...); write s3://bucket/prefix")
     return Path(path)
 
 
