@@ -97,18 +97,25 @@ def test_ray_run_into_s3_equals_local_run(small_dataset, s3_run):
     assert sum(m.startswith("label ") for m in messages) == 2
 
 
-def test_pointcloud_loader_over_s3_with_workers(small_dataset, s3_run):
+def test_pointcloud_loader_over_s3_with_workers(cluster, small_dataset, s3_run):
     """A PointCloudDataset over the S3 dataset, read by a DataLoader with 2 workers, gives the same batches as
     over the local copy."""
     import torch
 
     from contactart_data.loaders import PointCloudDataset
 
-    def batches(path):
+    def batches(path, unset=()):
         dataset = PointCloudDataset(path, split="all", points=256, seed=3)
-        return list(dataset.dataloader(batch_size=8, num_workers=2, shuffle=False))
+        with pytest.MonkeyPatch.context() as mp:
+            # The workers must not depend on their own environment: a forkserver started by an earlier test
+            # (before the S3 variables were set) forks workers without them (the fresh-clone CI failure).
+            for name in unset:
+                mp.delenv(name, raising=False)
+            return list(dataset.dataloader(batch_size=8, num_workers=2, shuffle=False))
 
-    local, remote = batches(str(small_dataset)), batches(s3_run)
+    s3, _ = cluster
+    remote = batches(s3_run, unset=tuple(s3.env))  # first: a forkserver it starts has no S3 variables either
+    local = batches(str(small_dataset))
     assert len(local) == len(remote) >= 5  # 2 episodes x 2 views x ~21 frames
     for a, b in zip(local, remote, strict=True):
         assert a.keys() == b.keys()

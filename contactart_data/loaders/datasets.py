@@ -27,7 +27,7 @@ from contactart_data.loaders.index import (
     set_name,
 )
 from contactart_data.loaders.targets import set_pose_targets
-from contactart_data.store.location import is_s3
+from contactart_data.store.location import parse_location
 
 # Label-set arrays a point-cloud sample reads, and the names it returns them under.
 PC_ARRAYS = ("points", "seg", "nocs", "contact", "contact_dist", "pixel", "valid", "part_rot", "part_trans",
@@ -44,7 +44,7 @@ PER_JOINT = ("qpos", "joint_valid")
 OPEN_TIMEOUT_S = 30.0
 
 
-def _open_store(path: str, snapshot_id: str):
+def _open_store(path, snapshot_id: str):
     """Open the store in this process; in a forked child whose parent ran icechunk this would hang, so it runs
     in a thread with a timeout and fails with a clear message instead."""
     from contactart_data.store import Dataset
@@ -93,7 +93,9 @@ class _StoreDataset(torch.utils.data.Dataset):
             raise ContactArtError(f"depth must be 'stereo' or 'clean', got {depth!r}")
         if split not in (*SPLITS, "all") and split_file is None:
             raise ContactArtError(f"unknown split {split!r}; use train, val, test or all")
-        self.path = str(path) if is_s3(path) else str(Path(path))
+        # A folder, or an S3 location carrying the AWS_* environment of this process to the workers
+        self.location = parse_location(path)
+        self.path = str(self.location)
         self.depth, self.points, self.threshold = depth, int(points), float(threshold)
         self.transform, self.seed, self.epoch, self.cache_sets = transform, int(seed), 0, int(cache_sets)
         # A folder for the on-disk set cache (loaders/setcache.py), or None to read every set from the store.
@@ -144,7 +146,7 @@ class _StoreDataset(torch.utils.data.Dataset):
     def _store(self):
         if self._ds is None or self._pid != os.getpid():  # never reuse a handle across a fork
             self._readers = {}
-            self._ds = _open_store(self.path, self.snapshot_id)
+            self._ds = _open_store(self.location, self.snapshot_id)
             self._pid = os.getpid()
         return self._ds
 

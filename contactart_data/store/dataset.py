@@ -616,7 +616,8 @@ class Dataset:
 
     def __reduce__(self):
         # Reopen by path and snapshot in the unpickling process: no handle crosses a process boundary.
-        return (Dataset.open, (str(self.path), self.snapshot_id))
+        # (an S3 location pickles with the AWS_* environment it was opened with: store/location.py)
+        return (Dataset.open, (self.path, self.snapshot_id))
 
     def reopen(self) -> Dataset:
         """The latest version of the same dataset."""

@@ -13,7 +13,7 @@ import os
 import re
 import socket
 import urllib.parse
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import icechunk
@@ -33,6 +33,11 @@ _S3_CODES = {
     "SlowDown": "the endpoint asks to slow down",
 }
 _CODE = re.compile(r"unhandled error \((\w+)\)|code: \"(\w+)\"")
+# The environment a location is read with, captured when it is parsed: a pickled location (a Dataset or a loader
+# sent to DataLoader workers) carries it, so a worker forked from a forkserver started before these were set
+# still reaches the same endpoint (tests/test_scale.py: the forkserver of an earlier test had none).
+S3_ENV = ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY",
+          "AWS_SESSION_TOKEN", "AWS_REGION", "AWS_DEFAULT_REGION")
 
 
 def is_s3(path: str | os.PathLike) -> bool:
@@ -42,10 +47,11 @@ def is_s3(path: str | os.PathLike) -> bool:
 
 @dataclass(frozen=True)
 class S3Location:
-    """A dataset under `prefix` in `bucket`; the endpoint is read from the environment when the storage is made."""
+    """A dataset under `prefix` in `bucket`, with the AWS_* environment it was parsed in (never printed)."""
 
     bucket: str
     prefix: str
+    env: tuple[tuple[str, str], ...] = field(default=(), repr=False, compare=False)
 
     @classmethod
     def parse(cls, url: str) -> S3Location:
@@ -58,7 +64,7 @@ class S3Location:
         if parsed.query or parsed.params or parsed.fragment or "@" in url:
             raise StoreError(f"bad S3 URL {url!r}: credentials and options come from the environment "
                              "(AWS_ACCESS_KEY_ID, AWS_ENDPOINT_URL, ...), not the URL")
-        return cls(bucket, prefix)
+        return cls(bucket, prefix, tuple((k, os.environ[k]) for k in S3_ENV if os.environ.get(k)))
 
     def __str__(self) -> str:
         return f"{S3_SCHEME}{self.bucket}/{self.prefix}" if self.prefix else f"{S3_SCHEME}{self.bucket}"
@@ -68,16 +74,23 @@ class S3Location:
         """The last component of the prefix (or the bucket), as Path.name is for a folder."""
         return self.prefix.rsplit("/", 1)[-1] if self.prefix else self.bucket
 
-    @staticmethod
-    def endpoint() -> str | None:
+    def get(self, name: str) -> str | None:
+        """An AWS_* variable as it was when the location was parsed."""
+        return dict(self.env).get(name) or None
+
+    def endpoint(self) -> str | None:
         """The endpoint URL from the environment, or None for AWS itself."""
-        return os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL") or None
+        return self.get("AWS_ENDPOINT_URL_S3") or self.get("AWS_ENDPOINT_URL")
+
+    def region(self) -> str:
+        """The region from the environment (us-east-1 when none is set; local servers ignore it)."""
+        return self.get("AWS_REGION") or self.get("AWS_DEFAULT_REGION") or DEFAULT_REGION
 
     def storage(self) -> icechunk.Storage:
         """icechunk's S3 storage for this location, endpoint and credentials from the environment."""
         endpoint = self.endpoint()
-        key, secret = os.environ.get("AWS_ACCESS_KEY_ID"), os.environ.get("AWS_SECRET_ACCESS_KEY")
-        region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION") or DEFAULT_REGION
+        key, secret = self.get("AWS_ACCESS_KEY_ID"), self.get("AWS_SECRET_ACCESS_KEY")
+        region = self.region()
         common = dict(
             bucket=self.bucket, prefix=self.prefix or None, region=region, endpoint_url=endpoint,
             allow_http=bool(endpoint and endpoint.startswith("http://")),
@@ -87,7 +100,7 @@ class S3Location:
         )
         if key and secret:
             return icechunk.s3_storage(**common, access_key_id=key, secret_access_key=secret,
-                                       session_token=os.environ.get("AWS_SESSION_TOKEN") or None)
+                                       session_token=self.get("AWS_SESSION_TOKEN"))
         return icechunk.s3_storage(**common, from_env=True)
 
     def check_reachable(self, timeout: float = 3.0) -> None:

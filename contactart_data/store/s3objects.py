@@ -5,10 +5,8 @@ with the same endpoint and credentials from the environment (store/location.py).
 
 from __future__ import annotations
 
-import os
-
 from contactart_data.errors import StoreError
-from contactart_data.store.location import DEFAULT_REGION, S3Location
+from contactart_data.store.location import S3Location
 
 
 def client(location: S3Location):
@@ -22,7 +20,10 @@ def client(location: S3Location):
     return boto3.client(
         "s3",
         endpoint_url=endpoint,
-        region_name=os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION") or DEFAULT_REGION,
+        region_name=location.region(),
+        aws_access_key_id=location.get("AWS_ACCESS_KEY_ID"),
+        aws_secret_access_key=location.get("AWS_SECRET_ACCESS_KEY"),
+        aws_session_token=location.get("AWS_SESSION_TOKEN"),
         config=Config(s3={"addressing_style": "path" if endpoint else "auto"},
                       retries={"max_attempts": 3, "mode": "standard"}),
     )
