@@ -2,8 +2,9 @@
 
 The endpoint and credentials of an S3 dataset come from the environment, as every AWS tool reads them:
 `AWS_ENDPOINT_URL` (or `contactart --endpoint URL`, which sets it), `AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`,
-`AWS_SESSION_TOKEN`, `AWS_REGION` / `AWS_DEFAULT_REGION`. Without a key in the environment icechunk's own
-credential chain is used (instance profiles, `~/.aws`). A location prints as its URL alone: no endpoint
+`AWS_SESSION_TOKEN`, `AWS_REGION` / `AWS_DEFAULT_REGION`, read when the URL is parsed and kept with the location
+(so a pickled location reaches the same endpoint in another process). Without a key in the environment icechunk's
+own credential chain is used (instance profiles, `~/.aws`). A location prints as its URL alone: no endpoint
 credentials are ever part of a message (tests/test_scale.py checks the secret never appears).
 """
 
