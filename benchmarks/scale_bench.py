@@ -220,12 +220,9 @@ def main(argv: list[str] | None = None) -> None:
                         ds = Dataset.open(url)
                         timing = TaskTiming()
 
-                        def commit(session, fork, done, ds=ds) -> None:
-                            with ds.write("noop", session=session) as batch:
-                                batch.merge(fork)
-
                         start = time.perf_counter()
-                        for _ in run_units(ds, range(args.noop_tasks), noop_unit, (1024,), options, commit, timing):
+                        for _ in run_units(ds, range(args.noop_tasks), noop_unit, (1024,), options,
+                                           lambda _unit, _result: "noop", timing=timing):
                             pass
                         wall = time.perf_counter() - start
                         rows.append((f"per-task overhead, {n} workers, s3 ({args.noop_tasks} no-op tasks)",

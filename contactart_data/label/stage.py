@@ -255,13 +255,12 @@ def label_contacts(
             units = [(eid, eid in todo, [(v, k, n) for e, v, k, n in cloud_todo if e == eid]) for eid in ids]
             units = [u for u in units if u[1] or u[2]]
 
-            def commit(session, fork, done) -> None:
-                (eid, do_object, clouds), _ = done
-                with ds.write(f"label {eid}: {int(do_object) + len(clouds)} sets", session=session) as batch:
-                    batch.merge(fork)
+            def message(unit, _result) -> str:
+                eid, do_object, clouds = unit
+                return f"label {eid}: {int(do_object) + len(clouds)} sets"
 
             for (eid, do_object, clouds), (agreement, frames, cloud_frames) in run_units(
-                ds, units, label_unit, (o,), ray, commit
+                ds, units, label_unit, (o,), ray, message
             ):
                 if do_object:
                     _pool(pooled, ds.episode(eid).attrs["category"], agreement)

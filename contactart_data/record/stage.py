@@ -231,17 +231,16 @@ def _run_on_ray(ds: Dataset, tasks, options: RayOptions, keep_failed: bool, coun
         units.append((task, *blobs[asset_id]))
         items[task.episode_id] = item
 
-    def commit(session, fork, done) -> None:
-        (task, _, _), (_, _, _, reasons) = done
-        if reasons and not keep_failed:
-            return  # rejected: nothing to commit
-        _, asset_id, folder, meta = items[task.episode_id]
-        with ds.write(f"record {task.episode_id}", session=session) as batch:
-            batch.merge(fork)
-            batch.rebase_to_tip()  # an earlier commit of this run may have stored the asset already
-            batch.add_asset(asset_id, folder, meta)
+    def message(unit, result) -> str | None:
+        rejected = result[3] and not keep_failed
+        return None if rejected else f"record {unit[0].episode_id}"
 
-    for _unit, result in run_units(ds, units, record_unit, (keep_failed,), options, commit):
+    def add_asset(batch, unit, _result) -> None:
+        _, asset_id, folder, meta = items[unit[0].episode_id]
+        batch.rebase_to_tip()  # an earlier commit of this run may have stored the asset already
+        batch.add_asset(asset_id, folder, meta)
+
+    for _unit, result in run_units(ds, units, record_unit, (keep_failed,), options, message, add_asset):
         count(*result)
 
 
@@ -316,7 +315,7 @@ def _run(ds: Dataset, tasks, summary: RecordSummary, workers: int, keep_failed: 
     with Progress(*columns, disable=not progress, transient=False) as bar:
         job = bar.add_task("record", total=len(tasks), status="")
 
-        def count(attempts: int, failures: Counter, sim_seconds: float, reasons: list[str]) -> bool:
+        def count(attempts: int, failures: Counter, sim_seconds: float, reasons: list[str]) -> None:
             summary.attempts += attempts
             summary.reasons.update(failures)
             summary.sim_seconds += sim_seconds
@@ -332,7 +331,6 @@ def _run(ds: Dataset, tasks, summary: RecordSummary, workers: int, keep_failed: 
             rtf = summary.sim_seconds / max(time.perf_counter() - t0, 1e-9)
             bar.update(job, advance=1, status=f"passed {summary.passed}  rejected {summary.rejected}  "
                                              f"kept-failed {summary.kept_failed}  RTF {rtf:.2f}")
-            return keep
 
         def done(item, result) -> None:
             task, asset_id, folder, meta = item

@@ -277,12 +277,10 @@ def render_dataset(
         bar = _Progress(total, progress)
         with bar:
             if ray is not None:
-                def commit(session, fork, done) -> None:
-                    (eid, miss, _), _added = done
-                    with ds.write(_render_message(eid, miss, options), session=session) as batch:
-                        batch.merge(fork)
+                def message(unit, _added) -> str:
+                    return _render_message(unit[0], unit[1], options)
 
-                for (eid, miss, n), added in run_units(ds, todo, render_unit, (options,), ray, commit):
+                for (eid, miss, n), added in run_units(ds, todo, render_unit, (options,), ray, message):
                     summary.per_episode[eid] = added
                     bar.advance(len(miss) * n)
             elif workers <= 1 or len(todo) <= 1:

@@ -43,9 +43,9 @@ class ScaleError(ContactArtError):
 class RayOptions:
     """Where and how to run tasks: the cluster address and what each task asks of it.
 
-    The per-task figures are the scheduler's reservations, not limits: a render task at 640x480 with D415 stereo
-    peaks at about 1.1 GB resident (SAPIEN + lavapipe + two views in flight), a record or label task at about
-    0.6 GB (measured on this 2-core machine, docs/scale.md)."""
+    The per-task figures are the scheduler's reservations, not limits. 1.5 GiB is a choice, not a measurement:
+    no task's peak memory was measured (a 640x480 view with stereo holds ~50 MB of arrays, plus SAPIEN and
+    lavapipe)."""
 
     address: str = "auto"
     cpus_per_task: float = 1.0
@@ -124,18 +124,19 @@ def run_units(
     task: Callable[..., tuple[Any, Any]],
     args: tuple,
     options: RayOptions,
-    commit: Callable[[Any, Any, Any], str | None],
+    message: Callable[[Any, Any], str | None],
+    before_commit: Callable[[Any, Any, Any], None] | None = None,
     timing: TaskTiming | None = None,
 ) -> Iterator[tuple[Any, Any]]:
     """Run `task(dataset_url, fork, unit, *args) -> (fork, result)` for every unit on the cluster, and commit each
-    unit's fork in unit order with `commit(session, fork, (unit, result))`, which merges it in a `ds.write`
-    batch. Yields (unit, result) after each commit."""
+    unit's fork in unit order: merged into the session it was forked from, in a `ds.write(message(unit, result))`
+    batch, where `before_commit(batch, unit, result)` may add more. A message of None commits nothing (a rejected
+    episode). Yields (unit, result) after each commit."""
     ray = connect(options.check())
     remote = _remote(ray, task, options)
     window = options.in_flight or max(2, 2 * int(ray.cluster_resources().get("CPU", 1)))
     timing = timing if timing is not None else TaskTiming()
     url = str(ds.path)
-    shared = tuple(ray.put(a) if isinstance(a, bytes | bytearray) and len(a) > 2**16 else a for a in args)
     pending: deque[tuple[Any, Any, Any]] = deque()
 
     def finish_oldest() -> tuple[Any, Any]:
@@ -151,7 +152,12 @@ def run_units(
             raise ScaleError(f"the task of {unit!r} lost its worker {options.max_retries + 1} times; "
                              "re-run to resume (finished episodes are committed)") from None
         start = time.perf_counter()
-        commit(session, fork, (unit, result))
+        text = message(unit, result)
+        if text is not None:
+            with ds.write(text, session=session) as batch:
+                batch.merge(fork)
+                if before_commit is not None:
+                    before_commit(batch, unit, result)
         timing.merge_commit += time.perf_counter() - start
         timing.units += 1
         return unit, result
@@ -163,6 +169,6 @@ def run_units(
         session = ds.writable_session()
         fork = session.fork()
         timing.fork += time.perf_counter() - start
-        pending.append((unit, session, remote.remote(url, fork, unit, *shared)))
+        pending.append((unit, session, remote.remote(url, fork, unit, *args)))
     while pending:
         yield finish_oldest()
