@@ -7,6 +7,8 @@
   split at a time, median over --inference clouds after 5 warm-up calls.
 - `--set` overrides a config entry as `contactart train --set` does (e.g. `data.train_split=all
   data.points=256 train.batch_size=4` for a smoke run on a small store).
+- **Contacts + hand** (with a contact head, e.g. `--set contact.head=diffusion`): per frame, the network,
+  the contact sampling and the hand refinement, medians over --inference frames with contacts.
 - **Training loop vs bare loop**: `train_category` (batch assembly with the RotateUp augmentation, learning-rate
   schedule, loss, optimiser step, progress) timed between its step 5 and step 5 + --steps through its
   `on_step` hook, with eval and checkpoints outside the window; the **bare loop** runs the same network, loss
@@ -33,8 +35,9 @@ sys.path.insert(0, str(REPO))
 
 from contactart_data.conventions.seeds import stable_seed  # noqa: E402
 from contactart_data.model.config import load_config  # noqa: E402
-from contactart_data.model.data import load_samples  # noqa: E402
+from contactart_data.model.data import load_samples, true_contacts  # noqa: E402
 from contactart_data.model.estimator import build_net, pose_loss, predict  # noqa: E402
+from contactart_data.model.evaluate import valid_points  # noqa: E402
 from contactart_data.model.train import batch_indices, learning_rate, train_category  # noqa: E402
 
 WARM = 5
@@ -71,11 +74,57 @@ def time_bare(config, train, steps: int) -> float:
             start = time.perf_counter()
         for g in opt.param_groups:
             g["lr"] = learning_rate(config, s)
-        loss, _ = pose_loss(net(b["points"]), b, config.loss)
+        out = net(b["points"])
+        loss, _ = pose_loss(out, b, config.loss)
+        if net.contact is not None:                      # the same contact loss as the real loop
+            g = torch.Generator().manual_seed(stable_seed("diffusion", t.seed, s))
+            loss = loss + config.contact.weight * net.contact.loss(
+                out["point_feat"], true_contacts(b, config.contact.radius), valid_points(b), g)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
     return (time.perf_counter() - start) / steps
+
+
+def time_contacts(net, config, val, calls: int) -> None:
+    """Per frame at batch 1: the network, contact sampling (contact.samples maps of contact.sample_steps
+    steps) and hand refinement (hand.iters steps) from a noisy initial hand towards the frame's predicted
+    contacts, or its true ones where the (untrained) network predicts none, so the refinement always runs."""
+    from contactart_data.hand.layer import HandLayer
+    from contactart_data.hand.resolve import load_hand_model_for
+    from contactart_data.model.hand_eval import _points_where
+    from contactart_data.model.hand_refine import noisy_hands, refine_hands
+
+    layer = HandLayer(load_hand_model_for(val.dataset["hand_model"]))
+    t = val.tensors
+    frames = torch.nonzero(true_contacts(t, config.contact.radius).any(-1))[:, 0].tolist() or [0]
+    keys = [(val.ids["episode_id"][i], val.ids["view"][i], val.ids["frame"][i]) for i in range(len(val))]
+    p0, t0 = noisy_hands(t["hand_pose"].double().numpy(), t["hand_trans"].double().numpy(), keys, config.hand, 1.0)
+    p0, t0 = torch.from_numpy(p0).float(), torch.from_numpy(t0).float()
+    g = torch.Generator().manual_seed(0)
+    net_s, samp_s, ref_s = [], [], []
+    for k in range(WARM + calls):
+        i = frames[k % len(frames)]
+        x = t["points"][i: i + 1]
+        a = time.perf_counter()
+        with torch.no_grad():
+            out = net(x)
+        b = time.perf_counter()
+        pred = net.contact.sample(out["point_feat"], g) > config.contact.threshold
+        c = time.perf_counter()
+        chosen = pred if pred.any() else true_contacts({kk: v[i: i + 1] for kk, v in t.items()}, config.contact.radius)
+        pts, m = _points_where(x, chosen)
+        refine_hands(layer, p0[i: i + 1], t["hand_shape"][i: i + 1], t0[i: i + 1], pts, m, config.hand)
+        d = time.perf_counter()
+        if k >= WARM:
+            net_s.append(b - a)
+            samp_s.append(c - b)
+            ref_s.append(d - c)
+    med = [1000 * statistics.median(v) for v in (net_s, samp_s, ref_s)]
+    print(f"contacts + hand, batch 1 ({config.contact.head}, K={config.contact.samples}, "
+          f"{config.contact.sampler} {config.contact.sample_steps} steps; refinement {config.hand.iters} steps): "
+          f"network {med[0]:.1f} ms, sampling {med[1]:.1f} ms, refinement {med[2]:.1f} ms; sampling + refinement "
+          f"{med[1] + med[2]:.0f} ms per frame (goal <= 2000), {(med[1] + med[2]) / med[0]:.1f}x the network")
 
 
 def main() -> None:
@@ -113,6 +162,8 @@ def main() -> None:
             times.append(time.perf_counter() - t0)
     print(f"inference, batch 1 ({config.method}, recovery {config.pose.recovery}): median "
           f"{1000 * statistics.median(times):.1f} ms per frame (p90 {1000 * sorted(times)[int(0.9 * len(times))]:.1f})")
+    if net.contact is not None:
+        time_contacts(net, config, val, args.inference)
     loop, bare = [], []
     torch.set_num_threads(args.threads)
     for _ in range(args.repeats):

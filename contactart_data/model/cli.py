@@ -49,10 +49,13 @@ def train_cmd(config: str, overrides: tuple[str, ...], categories: tuple[str, ..
               help="Override pose recovery or TTA settings, e.g. --set pose.recovery=ransac; repeatable.")
 @click.option("--tta", is_flag=True,
               help="Also evaluate after test-time adaptation with the checkpoint's discriminator (w/o and w/).")
+@click.option("--hands", is_flag=True,
+              help="Also evaluate hand refinement (the paper's Table 4): initial hand, Closest, the checkpoint's "
+                   "contact head, GT contacts.")
 @click.option("--out", default=None, type=click.Path(),
               help="Folder for results.json and results.md (default: CHECKPOINT/eval-SPLIT, or runs/oracle).")
 def eval_cmd(checkpoint: str, dataset: str, split: str, at: str | None, categories: tuple[str, ...],
-             depth: str | None, points: int | None, overrides: tuple[str, ...], tta: bool,
+             depth: str | None, points: int | None, overrides: tuple[str, ...], tta: bool, hands: bool,
              out: str | None) -> None:
     """Evaluate checkpoints on unseen instances: per slot and per category R_err (°), T_err (cm, at the part
     centre), 5°5cm, 10°10cm and exact oriented-box mIoU, in the paper's Table 2 layout with an unweighted
@@ -68,13 +71,14 @@ def eval_cmd(checkpoint: str, dataset: str, split: str, at: str | None, categori
       contactart eval oracle data/train5 --at v1 --depth clean
       contactart eval runs/estimator data/train5 --split val --set pose.recovery=ransac --out runs/cmp
       contactart eval runs/estimator-adv data/train5 --at v1 --tta --set tta.steps=10
+      contactart eval runs/contact-diffusion data/train5 --at v1 --hands --set contact.samples=8
     """
     from pathlib import Path
 
     from contactart_data.model.evaluate import evaluate, table_markdown, write_results
 
     results = evaluate(checkpoint, dataset, split=split, at=at, categories=list(categories) or None, depth=depth,
-                       overrides=overrides, points=points, tta=tta, progress=True)
+                       overrides=overrides, points=points, tta=tta, hands=hands, progress=True)
     if out is None:
         out = (Path("runs") / "oracle" / f"eval-{split}-{results['depth'] or 'stereo'}" if checkpoint == "oracle"
                else Path(checkpoint) / f"eval-{split}")

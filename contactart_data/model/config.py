@@ -193,6 +193,110 @@ class TTAConfig:
         return self
 
 
+CONTACT_HEADS = ("none", "diffusion", "affine", "regression")
+SCHEDULES = ("linear", "cosine")
+SAMPLERS = ("ddpm", "ddim")
+
+
+@dataclass(frozen=True)
+class ContactConfig:
+    """The contact prior (paper Sec 4.3, Eq 7-8; model-spec §3): the paper gives no number for any value here,
+    every one is ours. `head: none` trains no contact head (the estimator alone)."""
+
+    head: str = "none"               # diffusion (paper Eq 7), affine (ConcatSquash baseline), regression (BCE)
+    # The contact map: object points whose clean point lies within `radius` m of the hand surface (the paper:
+    # "smaller than a threshold", unspecified). null = the label set's own `contact` (data.threshold, 5 mm).
+    # Partial clouds rarely hold points within 5 mm of the hand (the hand hides its own contact patch):
+    # RADIUS_NOTE in docs/model.md gives the measured shares.
+    radius: float | None = 0.02
+    weight: float = 1.0              # lambda_diff of L = L_pose + lambda_adv L_adv + lambda_diff L_diff (Eq 8)
+    hidden: int = 128                # width of the noise (or regression) MLP's hidden layers
+    layers: int = 3                  # hidden layers
+    time_dim: int = 32               # sinusoidal time embedding
+    steps: int = 100                 # T: diffusion steps in training
+    schedule: str = "cosine"         # noise schedule (Nichol & Dhariwal); linear = Ho et al.'s betas
+    beta_start: float = 1e-4         # linear schedule only
+    beta_end: float = 0.02
+    sampler: str = "ddim"            # ddim (eta 0) over sample_steps, or ddpm (ancestral, all T steps)
+    sample_steps: int = 10
+    samples: int = 4                 # K generations averaged (SegDiff's "multiple generations")
+    threshold: float = 0.5           # a point is in contact when the mean of (x0 + 1) / 2 exceeds it
+
+    def check(self) -> ContactConfig:
+        if self.head not in CONTACT_HEADS:
+            raise ConfigError(f"contact.head must be one of {', '.join(CONTACT_HEADS)}, got {self.head!r}")
+        if self.schedule not in SCHEDULES:
+            raise ConfigError(f"contact.schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
+        if self.sampler not in SAMPLERS:
+            raise ConfigError(f"contact.sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
+        for k in ("hidden", "layers", "steps", "sample_steps", "samples"):
+            if getattr(self, k) < 1:
+                raise ConfigError(f"contact.{k} must be >= 1, got {getattr(self, k)}")
+        if self.time_dim < 2 or self.time_dim % 2:
+            raise ConfigError(f"contact.time_dim must be even and >= 2, got {self.time_dim}")
+        if self.sample_steps > self.steps:
+            raise ConfigError(f"contact.sample_steps ({self.sample_steps}) must be <= contact.steps ({self.steps})")
+        if self.radius is not None and not 0 < self.radius < 0.2:
+            raise ConfigError(f"contact.radius must be null or in (0, 0.2) m, got {self.radius}")
+        if self.weight < 0 or not 0 < self.threshold < 1:
+            raise ConfigError("contact.weight >= 0 and 0 < contact.threshold < 1")
+        if not 0 < self.beta_start < self.beta_end < 1:
+            raise ConfigError("contact: 0 < beta_start < beta_end < 1")
+        return self
+
+
+HAND_INITS = ("noisy_gt",)
+
+
+@dataclass(frozen=True)
+class HandConfig:
+    """Hand refinement from predicted contacts (paper Sec 4.4, Eq 9; model-spec §3.4) and its initial hands.
+    The paper gives only the Chamfer term; everything else here is ours."""
+
+    # Initial hand. noisy_gt: the ground-truth hand with seeded noise scaled so that the mean MPJPE over the
+    # split is init_mpjpe (FrankMocap's 64.3 mm on HOI4D, the paper's Table 4); mediapipe: HandLandmarker on the
+    # view's RGB, lifted with its depth and fitted with hand.fit_to_keypoints (not built yet: issue 16).
+    inits: tuple[str, ...] = ("noisy_gt",)
+    init_mpjpe: float = 64.3         # mm
+    # The noise's shape before scaling: per-axis translation (m), global rotation (rad, axis-angle, isotropic)
+    # and finger Euler angles (rad), all Gaussian; one scale multiplies all three.
+    noise_trans: float = 0.03
+    noise_rot: float = 0.15
+    noise_fingers: float = 0.15
+    # The optimisation: Adam on (global rotation 6D, translation, 15 x 3 finger Euler angles); shape fixed.
+    iters: int = 100
+    lr: float = 0.005                # Adam, rotations (6D) and finger angles (rad)
+    # m: about how far one step moves the hand. With the true contacts of a 256-point laptop store (66 frames,
+    # init 64.6 mm) two_way gave MPJPE 53.2 / 53.9 / 57.0 mm at 5e-5 / 1e-4 / 3e-4 (lr 0.005; 1e-3: 70.5):
+    # free translation lets Eq 9's hand -> contacts term pull the whole hand onto the contact patch.
+    lr_trans: float = 1e-4
+    chamfer: str = "two_way"         # two_way = the paper's Eq 9; points_to_hand = only its contact -> hand term
+    margin: float = 0.0              # m: a contact point costs max(0, distance - margin) (0 = Eq 9 as written)
+    w_chamfer: float = 1.0           # Eq 9, in metres
+    w_free: float = 0.0              # object points not in contact stay >= margin from the hand (0 = paper)
+    w_limit: float = 1.0             # squared hinge of finger angles outside hand.limits (rad^2)
+    w_init: float = 0.01             # stay near the initial hand: mean keypoint displacement^2 / (5 cm)^2
+    # Closest baseline (paper: "optimize the hand towards the closest object vertices"): C = the closest_k
+    # object points (segmented as object by the estimator) nearest to the initial hand's vertices.
+    closest_k: int = 32
+    min_contacts: int = 1            # fewer predicted contact points than this: keep the initial hand
+
+    def check(self) -> HandConfig:
+        for i in self.inits:
+            if i not in HAND_INITS:
+                raise ConfigError(f"hand.inits: unknown {i!r} ({', '.join(HAND_INITS)})")
+        if self.chamfer not in ("two_way", "points_to_hand"):
+            raise ConfigError(f"hand.chamfer must be two_way or points_to_hand, got {self.chamfer!r}")
+        if not self.lr_trans > 0:
+            raise ConfigError(f"hand.lr_trans must be > 0, got {self.lr_trans}")
+        if self.iters < 0 or not self.lr > 0 or self.closest_k < 1 or self.min_contacts < 1:
+            raise ConfigError("hand.iters >= 0, hand.lr > 0, hand.closest_k >= 1, hand.min_contacts >= 1")
+        for k in ("margin", "w_free", "init_mpjpe", "noise_trans", "noise_rot", "noise_fingers", "w_chamfer", "w_limit", "w_init"):
+            if getattr(self, k) < 0:
+                raise ConfigError(f"hand.{k} must be >= 0, got {getattr(self, k)}")
+        return self
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     name: str = "estimator"
@@ -205,13 +309,16 @@ class ModelConfig:
     pose: PoseConfig = field(default_factory=PoseConfig)
     adv: AdvConfig = field(default_factory=AdvConfig)
     tta: TTAConfig = field(default_factory=TTAConfig)
+    contact: ContactConfig = field(default_factory=ContactConfig)
+    hand: HandConfig = field(default_factory=HandConfig)
 
     def check(self) -> ModelConfig:
         if self.method not in METHODS:
             raise ConfigError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if not self.name or "/" in self.name:
             raise ConfigError(f"name must be a non-empty folder name, got {self.name!r}")
-        for part in (self.data, self.net, self.loss, self.train, self.pose, self.adv, self.tta):
+        for part in (self.data, self.net, self.loss, self.train, self.pose, self.adv, self.tta, self.contact,
+                     self.hand):
             part.check()
         return self
 
@@ -230,7 +337,7 @@ class ModelConfig:
 
 
 _SECTIONS = {"data": DataConfig, "net": NetConfig, "loss": LossConfig, "train": TrainConfig, "pose": PoseConfig,
-             "adv": AdvConfig, "tta": TTAConfig}
+             "adv": AdvConfig, "tta": TTAConfig, "contact": ContactConfig, "hand": HandConfig}
 
 
 def _plain(x: Any) -> Any:

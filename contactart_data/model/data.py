@@ -15,7 +15,7 @@ import torch
 
 from contactart_data.conventions.labelsets import pointcloud_set_name
 from contactart_data.conventions.seeds import stable_rng
-from contactart_data.conventions.slots import slot_names
+from contactart_data.conventions.slots import SEG_FIRST_PART, slot_names
 from contactart_data.errors import ContactArtError
 from contactart_data.loaders import PointCloudDataset
 from contactart_data.model.geometry import box_from_extents
@@ -23,7 +23,7 @@ from contactart_data.model.geometry import box_from_extents
 # The sample keys a model uses (docs/loaders.md gives shapes, frames and units), and those `RotateUp` needs
 # besides them to move a sample consistently.
 KEYS = ("points", "seg_slot", "nocs", "part_rot", "part_rot6d", "slot_valid", "slot_visible", "part_nocs_scale",
-        "part_nocs_trans", "nocs_box", "part_center", "boxes", "n_valid")
+        "part_nocs_trans", "nocs_box", "part_center", "boxes", "n_valid", "contact", "contact_dist")
 AUGMENT_KEYS = ("up", "part_trans", "part_scale", "part_extents", "box_center", "nocs_center", "joint_type",
                 "joint_axis", "joint_pivot", "hand_joints", "hand_pose", "hand_shape", "hand_trans")
 IDS = ("episode_id", "instance_id", "view", "frame")
@@ -99,6 +99,19 @@ def load_samples(path: str, category: str, split: str, *, version: str | None, d
             "hand_model": ds.index.hand_model, "instances": list(ds.instances),
             "slots": list(slot_names(category))}
     return Samples(category, tensors, ids, meta)
+
+
+def true_contacts(tensors: dict[str, torch.Tensor], radius: float | None) -> torch.Tensor:
+    """(B, N) bool: the ground-truth contact map of the valid points. radius None: the label set's `contact`
+    (object points within its threshold of the hand surface); else the object points (`seg_slot` >= 2) whose
+    clean point lies within `radius` m of the hand surface (`contact_dist`), a wider contact region than the
+    label set's without relabelling."""
+    n = tensors["points"].shape[1]
+    valid = torch.arange(n, device=tensors["points"].device)[None] < tensors["n_valid"][:, None]
+    if radius is None:
+        return tensors["contact"] & valid
+    on_object = tensors["seg_slot"] >= SEG_FIRST_PART
+    return on_object & (tensors["contact_dist"].float() < radius) & valid
 
 
 def mean_nocs_box(samples: Samples) -> torch.Tensor:

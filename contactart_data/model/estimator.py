@@ -18,7 +18,8 @@ import torch
 from torch import nn
 
 from contactart_data.conventions.slots import SEG_FIRST_PART
-from contactart_data.model.config import LossConfig, ModelConfig, NetConfig, PoseConfig
+from contactart_data.model.config import ContactConfig, LossConfig, ModelConfig, NetConfig, PoseConfig
+from contactart_data.model.contact import ContactHead
 from contactart_data.model.geometry import (
     box_from_extents,
     posed_boxes,
@@ -37,10 +38,11 @@ def _head(c_in: int, hidden: int, c_out: int) -> nn.Sequential:
 
 
 class PartPoseNet(nn.Module):
-    """points (B, N, 3) in the camera frame (m) -> seg_logits (B, N, 2 + P), nocs (B, N, P, 3) and, with a
-    rotation head, rot6d (B, P, 6). The input is centred on its centroid (translation-free features)."""
+    """points (B, N, 3) in the camera frame (m) -> seg_logits (B, N, 2 + P), nocs (B, N, P, 3), with a
+    rotation head rot6d (B, P, 6), and with a contact head point_feat (B, N, C) for it. The input is centred on its centroid (translation-free features)."""
 
-    def __init__(self, num_slots: int, net: NetConfig, rotation_head: bool = True):
+    def __init__(self, num_slots: int, net: NetConfig, rotation_head: bool = True,
+                 contact: ContactConfig | None = None):
         super().__init__()
         self.num_slots = num_slots
         self.backbone = PointNet2([(n, r, k, tuple(m)) for n, r, k, m in net.sa], [tuple(m) for m in net.fp])
@@ -51,6 +53,8 @@ class PartPoseNet(nn.Module):
                                        nn.BatchNorm1d(net.rot_hidden), nn.ReLU(inplace=True),
                                        nn.Linear(net.rot_hidden, 6 * num_slots))
                          if rotation_head else None)
+        # The contact prior (paper Sec 4.3) on the per-point features: its loss reaches the backbone (Eq 8).
+        self.contact = (ContactHead(c, contact) if contact is not None and contact.head != "none" else None)
 
     def forward(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
         x = points - points.mean(1, keepdim=True)
@@ -61,11 +65,13 @@ class PartPoseNet(nn.Module):
                "nocs": self.nocs_head(f).transpose(1, 2).reshape(b, n, self.num_slots, 3)}
         if self.rot_head is not None:
             out["rot6d"] = self.rot_head(glob).reshape(b, self.num_slots, 6)
+        if self.contact is not None:
+            out["point_feat"] = feats                                  # (B, N, C): the contact head's condition
         return out
 
 
 def build_net(config: ModelConfig, num_slots: int) -> PartPoseNet:
-    return PartPoseNet(num_slots, config.net, rotation_head=config.method == "contactart")
+    return PartPoseNet(num_slots, config.net, rotation_head=config.method == "contactart", contact=config.contact)
 
 
 def pose_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], weights: LossConfig

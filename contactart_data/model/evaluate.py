@@ -22,7 +22,8 @@ from contactart_data.conventions.slots import slot_names
 from contactart_data.errors import ContactArtError
 from contactart_data.model.checkpoint import CheckpointError, find_checkpoints, load_checkpoint
 from contactart_data.model.config import ConfigError, ModelConfig, PoseConfig, config_from_dict
-from contactart_data.model.data import Samples, load_samples
+from contactart_data.model.contact import contact_scores
+from contactart_data.model.data import Samples, load_samples, true_contacts
 from contactart_data.model.estimator import PartPoseNet, predict, recover_poses, slot_members
 from contactart_data.model.metrics import MIN_POINTS, TABLE_METRICS, average_row, pair_metrics, summarise
 
@@ -41,9 +42,19 @@ PAPER_HOI4D = {
 }
 
 
+# `--set` keys of the contact head that change only how it samples, not its weights.
+SAMPLING_KEYS = ("contact.threshold=", "contact.samples=", "contact.sampler=", "contact.sample_steps=")
+
+
 def slot_point_counts(batch: dict[str, torch.Tensor]) -> torch.Tensor:
     """(B, P): the points of each slot among the first n_valid (the rest repeat them)."""
     return slot_members(batch["seg_slot"], batch["slot_valid"].shape[1], batch["n_valid"]).sum(-1)
+
+
+def valid_points(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(B, N) bool: the first n_valid points of each cloud (the rest repeat them)."""
+    n = batch["points"].shape[1]
+    return torch.arange(n, device=batch["points"].device)[None] < batch["n_valid"][:, None]
 
 
 def _pairs(res: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -76,20 +87,40 @@ def _report(category: str, pairs: dict[str, np.ndarray], seg_acc: float | None) 
 
 
 def evaluate_samples(net: PartPoseNet, mean_box: torch.Tensor, config: ModelConfig, samples: Samples,
-                     batch_size: int = 32) -> dict[str, Any]:
-    """Metrics of a model on held-in-memory samples of one category (the val pass of training uses this)."""
+                     batch_size: int = 32, keep: dict[str, torch.Tensor] | None = None) -> dict[str, Any]:
+    """Metrics of a model on held-in-memory samples of one category (the val pass of training uses this). With a
+    contact head, also the contact map's precision, recall, F1 and IoU (`contact`). `keep`, when given, receives
+    the per-sample outputs the hand evaluation reuses: `contact_map` (S, N) in [0, 1] and `seg` (S, N)."""
     was_training = net.training
     net.eval()
     gen = torch.Generator().manual_seed(stable_seed("ransac", config.train.seed))
-    chunks, correct, total = [], 0, 0
+    gen_c = torch.Generator().manual_seed(stable_seed("contact-sample", config.train.seed))
+    device = next(net.parameters()).device
+    chunks, correct, total, maps, segs = [], 0, 0, [], []
     for start in range(0, len(samples), batch_size):
         b = samples.batch(range(start, min(len(samples), start + batch_size)))
-        res = predict(net, b["points"], mean_box, config, generator=gen)
+        with torch.no_grad():
+            out = net(b["points"].to(device))
+        res = predict(net, b["points"], mean_box, config, out=out, generator=gen)
         chunks.append(_pairs(res, b))
         correct += int((res["seg"] == b["seg_slot"]).sum())
         total += b["seg_slot"].numel()
+        segs.append(res["seg"])
+        if net.contact is not None:
+            maps.append(net.contact.sample(out["point_feat"], gen_c).cpu())
     net.train(was_training)
-    return _report(samples.category, _concat(chunks), correct / max(total, 1))
+    if keep is not None:
+        keep["seg"] = torch.cat(segs)
+    report = _report(samples.category, _concat(chunks), correct / max(total, 1))
+    if maps:
+        contact_map = torch.cat(maps)
+        t = samples.tensors
+        valid = valid_points(t)
+        report["contact"] = contact_scores(contact_map > config.contact.threshold,
+                                           true_contacts(t, config.contact.radius), valid)
+        if keep is not None:
+            keep["contact_map"] = contact_map
+    return report
 
 
 def evaluate_samples_tta(net: PartPoseNet, disc: Any, mean_box: torch.Tensor, config: ModelConfig,
@@ -134,17 +165,20 @@ def evaluate_oracle(samples: Samples, pose: PoseConfig | None = None) -> dict[st
 def evaluate(checkpoint: str | os.PathLike, dataset: str | os.PathLike, split: str = "test",
              at: str | None = None, categories: list[str] | None = None, depth: str | None = None,
              overrides: list[str] | tuple[str, ...] = (), points: int | None = None, tta: bool = False,
-             progress: bool = False) -> dict[str, Any]:
+             hands: bool = False, progress: bool = False) -> dict[str, Any]:
     """Evaluate the checkpoint(s) at `checkpoint` (a step folder, a category run folder or a run folder of
     categories; or the word `oracle`) on `split` of `dataset` at version `at`. Returns the results mapping that
     `write_results` writes. `overrides` (`pose.key=value`) change how poses are recovered from the network's
     outputs (recovery, canonical box), e.g. to compare choices on val; `tta.*` ones the adaptation. With `tta`,
     each checkpoint is also evaluated after test-time adaptation with its discriminator (`categories_tta`,
-    `Average_tta`: the paper's Table 7 compares the two)."""
+    `Average_tta`: the paper's Table 7 compares the two). With `hands`, each category also gets the hand
+    evaluation of the paper's Table 4 (model/hand_eval.py) under `hands`; a checkpoint with a contact head
+    always gets its contact map's precision, recall, F1 and IoU under `contact`."""
     started = time.time()
     for a in overrides:
-        if not a.startswith(("pose.", "tta.")):
-            raise ContactArtError(f"--set {a!r}: evaluation overrides only pose.* and tta.* settings")
+        if not a.startswith(("pose.", "tta.", "hand.") + SAMPLING_KEYS):
+            raise ContactArtError(f"--set {a!r}: evaluation overrides only pose.*, tta.*, hand.* and the contact "
+                                  f"sampling settings ({', '.join(k.rstrip('=') for k in SAMPLING_KEYS)})")
     per_cat: dict[str, Any] = {}
     per_cat_tta: dict[str, Any] = {}
     sources: dict[str, Any] = {}
@@ -187,7 +221,14 @@ def evaluate(checkpoint: str | os.PathLike, dataset: str | os.PathLike, split: s
             s = load_samples(str(dataset), c, split, version=at, depth=d, points=cfg.data.points,
                              threshold=cfg.data.threshold, progress=progress)
             _check_fits(path, meta, s)
-            per_cat[c] = evaluate_samples(net.to(cfg.device()), mean_box, cfg, s)
+            if net.contact is not None:
+                net.contact.config = cfg.contact          # sampling overrides (the structure is the checkpoint's)
+            keep: dict[str, torch.Tensor] = {}
+            per_cat[c] = evaluate_samples(net.to(cfg.device()), mean_box, cfg, s, keep=keep)
+            if hands:
+                from contactart_data.model.hand_eval import evaluate_hands
+
+                per_cat[c]["hands"] = evaluate_hands(s, cfg, keep["seg"], keep.get("contact_map"))
             if tta:
                 from contactart_data.model.checkpoint import load_discriminator
 
@@ -259,7 +300,41 @@ def table_markdown(results: dict[str, Any], title: str | None = None) -> str:
                 lines.append(f"| {cat if i == 0 else ''} | {label} | {plain[cat][key]:.2f} | {r[key]:.2f} |")
         per_frame = [r["tta_seconds_per_frame"] for r in results["categories_tta"].values()]
         lines += ["", f"TTA time: {1000 * max(per_frame):.0f} ms per frame at most over the categories."]
+    lines += _contact_markdown(results)
     return "\n".join(lines) + "\n"
+
+
+def _contact_markdown(results: dict[str, Any]) -> list[str]:
+    """The contact map's scores and the hand table (the paper's Table 4 columns this checkpoint gives)."""
+    cats = results["categories"]
+    lines: list[str] = []
+    if any("contact" in r for r in cats.values()):
+        lines += ["", "Contact map, per point over the valid points (%):", "",
+                  "| Category | precision | recall | F1 | IoU | true points | predicted points |",
+                  "|---|---|---|---|---|---|---|"]
+        for cat, r in cats.items():
+            if "contact" in r:
+                c = r["contact"]
+                lines.append(f"| {cat} | {c['precision']:.2f} | {c['recall']:.2f} | {c['F1']:.2f} | {c['IoU']:.2f} | "
+                             f"{c['true_points']} | {c['pred_points']} |")
+    settings = sorted({k for r in cats.values() for k in r.get("hands", {}).get("settings", {})})
+    for init in settings:
+        cols = next(r["hands"]["settings"][init]["columns"] for r in cats.values() if "hands" in r)
+        names = list(cols)
+        lines += ["", f"Hands, initial hand `{init}`, mean over contact frames (mm, camera frame; the paper's "
+                      f"Table 4 columns this checkpoint gives):", "",
+                  "| Category | Metric | " + " | ".join(names) + " | frames |",
+                  "|---" * (len(names) + 3) + "|"]
+        for cat, r in cats.items():
+            h = r.get("hands", {}).get("settings", {}).get(init)
+            if h is None:
+                continue
+            for i, metric in enumerate(("MPJPE", "MPVPE", "PA-MPJPE")):
+                vals = [h["columns"][n]["contact"][metric] for n in names]
+                cells = " | ".join("-" if v is None else f"{v:.1f}" for v in vals)
+                frames = f"{r['hands']['contact_frames']} of {r['hands']['frames']}" if i == 0 else ""
+                lines.append(f"| {cat if i == 0 else ''} | {metric} | {cells} | {frames} |")
+    return lines
 
 
 def write_results(results: dict[str, Any], out: str | os.PathLike) -> tuple[Path, Path]:

@@ -24,10 +24,10 @@ from contactart_data.conventions.seeds import stable_seed
 from contactart_data.errors import ContactArtError
 from contactart_data.model.checkpoint import LAST, git_commit, save_checkpoint
 from contactart_data.model.config import ModelConfig, config_from_dict
-from contactart_data.model.data import Samples, load_samples, mean_nocs_box
+from contactart_data.model.data import Samples, load_samples, mean_nocs_box, true_contacts
 from contactart_data.model.discriminator import BoxDiscriminator, adv_loss, d_loss
 from contactart_data.model.estimator import build_net, count_parameters, differentiable_boxes, pose_loss
-from contactart_data.model.evaluate import evaluate_samples, slot_point_counts
+from contactart_data.model.evaluate import evaluate_samples, slot_point_counts, valid_points
 from contactart_data.model.metrics import MIN_POINTS
 
 
@@ -169,6 +169,13 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
                 group["lr"] = learning_rate(config, step)
             out = net(batch["points"])
             loss, parts = pose_loss(out, batch, config.loss)
+            if net.contact is not None and not frozen:    # the contact prior, end to end (paper Eq 8)
+                g = torch.Generator().manual_seed(stable_seed("diffusion", t.seed, step))
+                target = true_contacts(batch, config.contact.radius)
+                l_diff = net.contact.loss(out["point_feat"], target, valid_points(batch), g)
+                loss = loss + config.contact.weight * l_diff
+                parts["diff" if net.contact.head != "regression" else "bce"] = float(l_diff.detach())
+                parts["total"] = float(loss.detach())
             if disc is not None:                          # frozen: no parameter of `out` takes a gradient
                 fake = differentiable_boxes(out, batch["points"], box_on_device)
                 mask = batch["slot_valid"] & (slot_point_counts(batch) >= MIN_POINTS)
@@ -199,9 +206,11 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
             last_step = step == end
             if step % t.eval_every == 0 or (last_step and step == t.steps):
                 val_metrics = evaluate_samples(net, mean_box, config, val)
+                cm = val_metrics.get("contact")
                 bar.note(f"{category} step {step}: val 5°5cm {val_metrics['5deg5cm']:.1f}% mIoU "
                          f"{val_metrics['mIoU']:.1f} R_err {val_metrics['R_err']:.2f}° T_err "
-                         f"{val_metrics['T_err']:.2f} cm seg {100 * val_metrics['seg_acc']:.1f}%", log)
+                         f"{val_metrics['T_err']:.2f} cm seg {100 * val_metrics['seg_acc']:.1f}%"
+                         + (f" contact F1 {cm['F1']:.1f} IoU {cm['IoU']:.1f}" if cm else ""), log)
             if step % t.checkpoint_every == 0 or last_step or interrupted:
                 ckpt = save_checkpoint(run_dir, step, net, mean_box, opt, config, disc=disc, optimizer_disc=opt_d,
                                        meta=

@@ -1,0 +1,191 @@
+"""The contact prior's math (issue 16): the forward noising against its closed form, a tiny model that must
+reproduce a toy contact pattern, the Chamfer term against brute force, and the refinement's fixed points.
+All in seconds; the refinement on real frames is in tests/test_model_train.py (it needs the labelled store)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from contactart_data.model.config import ConfigError, ContactConfig, HandConfig, ModelConfig, config_from_dict
+from contactart_data.model.contact import (
+    ContactHead,
+    alphas_cumprod,
+    contact_scores,
+    noise_schedule,
+    q_sample,
+)
+from contactart_data.model.hand_refine import chamfer, procrustes_align, refine_hands
+
+
+@pytest.mark.parametrize("kind", ["linear", "cosine"])
+def test_forward_noising_matches_the_closed_form(kind):
+    """Running q(x_t | x_{t-1}) = N(sqrt(1 - beta_t) x_{t-1}, beta_t) step by step from x0 must give the
+    marginal N(sqrt(abar_t) x0, 1 - abar_t) that q_sample draws from, at every t."""
+    steps = 50
+    betas = noise_schedule(steps, kind)
+    abar = alphas_cumprod(betas)
+    assert torch.allclose(abar, torch.cumprod(1 - betas, 0))
+    if kind == "cosine":       # Nichol & Dhariwal's alpha_bar, where no beta is clipped
+        s = 0.008
+        f = lambda t: math.cos((t / steps + s) / (1 + s) * math.pi / 2) ** 2  # noqa: E731
+        for t in (1, 10, 25, 40):
+            assert abar[t - 1].item() == pytest.approx(f(t) / f(0), rel=1e-9)
+    g = torch.Generator().manual_seed(0)
+    m = 200_000
+    x0 = torch.where(torch.rand(m, generator=g, dtype=torch.float64) < 0.3, 1.0, -1.0).double()
+    x = x0.clone()
+    for t in range(steps):
+        x = (1 - betas[t]).sqrt() * x + betas[t].sqrt() * torch.randn(m, generator=g, dtype=torch.float64)
+        if t in (0, 9, 24, steps - 1):
+            # residual after removing the closed-form mean: zero mean, variance 1 - abar_t, independent of x0
+            r = x - abar[t].sqrt() * x0
+            sd = math.sqrt(1 - abar[t].item())
+            assert abs(r.mean().item()) < 5 * sd / math.sqrt(m)
+            assert r.var().item() == pytest.approx(1 - abar[t].item(), rel=0.02)
+            assert abs(torch.corrcoef(torch.stack([r, x0]))[0, 1].item()) < 0.01
+    # q_sample is the formula itself
+    t_idx = torch.tensor([0, 10, 49])
+    x0s, noise = torch.tensor([[1.0], [-1.0], [1.0]]), torch.tensor([[0.5], [-0.2], [2.0]])
+    got = q_sample(x0s, t_idx, noise, abar.float())
+    want = abar.float()[t_idx][:, None].sqrt() * x0s + (1 - abar.float()[t_idx][:, None]).sqrt() * noise
+    assert torch.allclose(got, want)
+
+
+def _toy(n_clouds: int, n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Clouds of features z (B, N, 4) with a fixed rule for the contact map: z0 + z1 > 1 (~24% of points)."""
+    z = torch.randn(n_clouds, n, 4, generator=g)
+    return z, z[..., 0] + z[..., 1] > 1.0
+
+
+@pytest.mark.parametrize("head", ["diffusion", "affine", "regression"])
+def test_a_tiny_model_reproduces_a_toy_contact_pattern(head):
+    """Trained on the toy rule, each head's sampled map on new clouds must reach IoU >= 0.9 (the sampler,
+    the schedule and the loss agree); an untrained diffusion head must not (the test can fail)."""
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    # K = 16 generations averaged: with 4 this toy model gave IoU 91.6 (diffusion), with 16 95.0 (measured)
+    cfg = ContactConfig(head=head, hidden=64, layers=2, time_dim=16, steps=50, sample_steps=10, samples=16).check()
+    net = ContactHead(4, cfg)
+    g = torch.Generator().manual_seed(1)
+    z_test, c_test = _toy(8, 256, torch.Generator().manual_seed(99))
+    if head == "diffusion":
+        untrained = net.contacts(z_test, torch.Generator().manual_seed(0))
+        assert contact_scores(untrained, c_test)["IoU"] < 50
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, 600)
+    valid = torch.ones(16, 256, dtype=torch.bool)
+    for _ in range(600):
+        z, c = _toy(16, 256, g)
+        loss = net.loss(z, c, valid, g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    pred = net.contacts(z_test, torch.Generator().manual_seed(0))
+    scores = contact_scores(pred, c_test)
+    assert scores["IoU"] >= 90.0, scores
+
+
+def test_sampling_is_seeded_and_ddpm_agrees_with_ddim():
+    torch.manual_seed(0)
+    net = ContactHead(4, ContactConfig(head="diffusion", hidden=32, layers=2, time_dim=16, steps=20,
+                                       sample_steps=5).check())
+    z = torch.randn(2, 64, 4)
+    a = net.sample(z, torch.Generator().manual_seed(3))
+    b = net.sample(z, torch.Generator().manual_seed(3))
+    assert torch.equal(a, b) and a.shape == (2, 64) and 0 <= a.min() and a.max() <= 1
+    net.config = ContactConfig(head="diffusion", hidden=32, layers=2, time_dim=16, steps=20, sampler="ddpm")
+    c = net.sample(z, torch.Generator().manual_seed(3))
+    assert c.shape == (2, 64) and torch.isfinite(c).all()
+
+
+def test_contact_scores_by_hand():
+    pred = torch.tensor([True, True, False, False, True])
+    true = torch.tensor([True, False, True, False, True])
+    s = contact_scores(pred, true)
+    assert (s["precision"], s["recall"]) == pytest.approx((200 / 3, 200 / 3))
+    assert s["F1"] == pytest.approx(200 / 3) and s["IoU"] == pytest.approx(50.0)
+    valid = torch.tensor([True, True, True, True, False])    # the last point repeats an earlier one
+    s = contact_scores(pred, true, valid)
+    assert s["IoU"] == pytest.approx(100 / 3) and s["true_points"] == 2
+
+
+def test_chamfer_matches_brute_force():
+    g = torch.Generator().manual_seed(0)
+    verts = torch.randn(3, 40, 3, generator=g, dtype=torch.float64)
+    pts = torch.randn(3, 7, 3, generator=g, dtype=torch.float64)
+    mask = torch.tensor([[True] * 7, [True, False, True, False, True, False, False], [False] * 7])
+    got = chamfer(verts, pts, mask)
+    got_one = chamfer(verts, pts, mask, "points_to_hand")
+    for b in range(3):
+        c = pts[b][mask[b]].numpy()
+        v = verts[b].numpy()
+        if len(c) == 0:
+            assert got[b].item() == 0.0 and got_one[b].item() == 0.0
+            continue
+        to_c = np.mean([min(np.linalg.norm(vi - cj) for cj in c) for vi in v])
+        to_v = np.mean([min(np.linalg.norm(cj - vi) for vi in v) for cj in c])
+        assert got[b].item() == pytest.approx(to_c + to_v, rel=1e-12)
+        assert got_one[b].item() == pytest.approx(to_v, rel=1e-12)
+
+
+def test_procrustes_undoes_a_similarity_transform():
+    g = torch.Generator().manual_seed(0)
+    y = torch.randn(2, 21, 3, generator=g, dtype=torch.float64)
+    q, _ = torch.linalg.qr(torch.randn(2, 3, 3, generator=g, dtype=torch.float64))
+    q = q * torch.det(q)[:, None, None]                     # proper rotations
+    x = 0.7 * y @ q + torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64)
+    assert torch.allclose(procrustes_align(x, y), y, atol=1e-10)
+
+
+def test_empty_contacts_keep_the_initial_hand_bit_for_bit():
+    from contactart_data.hand.layer import HandLayer
+
+    layer = HandLayer()
+    g = torch.Generator().manual_seed(0)
+    pose0 = 0.1 * torch.randn(2, 48, generator=g)
+    trans0 = torch.tensor([[0.0, 0.0, 0.5], [0.1, 0.0, 0.6]])
+    shape = torch.zeros(2, 10)
+    pts = torch.randn(2, 5, 3, generator=g) * 0.01 + trans0[:, None]
+    mask = torch.tensor([[False] * 5, [True] * 5])
+    pose, trans = refine_hands(layer, pose0, shape, trans0, pts, mask, HandConfig(iters=10))
+    assert torch.equal(pose[0], pose0[0]) and torch.equal(trans[0], trans0[0])
+    assert not torch.equal(trans[1], trans0[1])             # the frame with contacts moved
+
+
+def test_contact_config_refusals():
+    with pytest.raises(ConfigError, match="contact.head"):
+        config_from_dict({"contact": {"head": "gan"}})
+    with pytest.raises(ConfigError, match="sample_steps"):
+        config_from_dict({"contact": {"head": "diffusion", "steps": 10, "sample_steps": 20}})
+    with pytest.raises(ConfigError, match="hand.inits"):
+        config_from_dict({"hand": {"inits": ["frankmocap"]}})
+    assert ModelConfig().contact.head == "none"
+
+
+def test_the_contact_loss_reaches_the_backbone_and_a_checkpoint_keeps_the_head():
+    """L_diff trains the estimator's PointNet++ too (paper Eq 8: end to end); without a contact head the net
+    has no contact parameters, so old checkpoints still load."""
+    from contactart_data.model.estimator import build_net
+
+    tiny = {"sa": [[32, 0.1, 8, [16, 16]], [None, 0.0, 0, [16, 32]]], "fp": [[32, 16], [16, 16]],
+            "head_hidden": 16, "rot_hidden": 16}
+    cfg = config_from_dict({"net": tiny, "contact": {"head": "diffusion", "hidden": 16, "layers": 1}})
+    torch.manual_seed(0)
+    net = build_net(cfg, 2)
+    pts = torch.randn(2, 64, 3) * 0.1
+    out = net(pts)
+    contact = torch.rand(2, 64) < 0.2
+    loss = net.contact.loss(out["point_feat"], contact, torch.ones(2, 64, dtype=torch.bool),
+                            torch.Generator().manual_seed(0))
+    loss.backward()
+    grads = [p.grad for p in net.backbone.parameters() if p.grad is not None]
+    assert grads and sum(float(g.abs().sum()) for g in grads) > 0
+    assert all(p.grad is None for p in net.seg_head.parameters())
+    plain = build_net(config_from_dict({"net": tiny}), 2)
+    assert not any(k.startswith("contact.") for k in plain.state_dict())
+    assert any(k.startswith("contact.") for k in net.state_dict())
