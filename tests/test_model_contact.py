@@ -112,6 +112,10 @@ def test_contact_scores_by_hand():
     valid = torch.tensor([True, True, True, True, False])    # the last point repeats an earlier one
     s = contact_scores(pred, true, valid)
     assert s["IoU"] == pytest.approx(100 / 3) and s["true_points"] == 2
+    none = contact_scores(torch.zeros(5, dtype=torch.bool), true)    # predicting nothing scores 0, not 100
+    assert none["precision"] == 0.0 and none["recall"] == 0.0 and none["F1"] == 0.0
+    empty = contact_scores(torch.zeros(5, dtype=torch.bool), torch.zeros(5, dtype=torch.bool))
+    assert empty["precision"] == empty["IoU"] == 100.0
 
 
 def test_chamfer_matches_brute_force():
@@ -189,3 +193,26 @@ def test_the_contact_loss_reaches_the_backbone_and_a_checkpoint_keeps_the_head()
     plain = build_net(config_from_dict({"net": tiny}), 2)
     assert not any(k.startswith("contact.") for k in plain.state_dict())
     assert any(k.startswith("contact.") for k in net.state_dict())
+
+
+def test_a_run_differing_only_in_evaluation_settings_resumes(tmp_path):
+    """hand.* and the contact sampling settings do not change training, so a run resumes across them; a
+    structural contact setting does not."""
+    from contactart_data.errors import ContactArtError
+    from contactart_data.model.train import _resume
+
+    base = {"runs_dir": str(tmp_path), "contact": {"head": "diffusion"}}
+    cfg = config_from_dict(base)
+    run = tmp_path / "estimator" / "laptop"
+    step = run / "step-000001"
+    step.mkdir(parents=True)
+    import yaml
+
+    (step / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict()))
+    torch.save({"step": 1, "optimizer": {}}, step / "train_state.pt")
+    (run / "last").symlink_to("step-000001")
+    same = config_from_dict({**base, "contact": {"head": "diffusion", "threshold": 0.1, "samples": 8},
+                             "hand": {"iters": 5, "inits": ["mediapipe"]}})
+    assert _resume(run, same)[1] == 1
+    with pytest.raises(ContactArtError, match="contact.hidden"):
+        _resume(run, config_from_dict({**base, "contact": {"head": "diffusion", "hidden": 64}}))

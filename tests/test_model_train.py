@@ -294,7 +294,7 @@ def test_training_with_a_contact_head_and_eval_with_hands(store, tmp_path):
     assert h["contact_frames"] > 0
     cols = h["settings"]["noisy_gt"]["columns"]
     assert list(cols) == ["init", "closest", "predicted", "gt_contacts"]
-    assert cols["init"]["all"]["MPJPE"] == pytest.approx(64.3, abs=0.1)
+    assert cols["init"]["contact"]["MPJPE"] == pytest.approx(64.3, abs=0.1)
     assert all(cols[k]["contact"]["MPJPE"] > 0 for k in cols)
     assert _timeless(outs[0]["categories"]) == _timeless(outs[1]["categories"])
     md = (tmp_path / "h0" / "results.md").read_text()

@@ -194,6 +194,9 @@ class TTAConfig:
 
 
 CONTACT_HEADS = ("none", "diffusion", "affine", "regression")
+# contact.* settings that change only how a trained head samples: `eval --set` may change them, and a
+# training run that differs only in them (or in hand.*, evaluation-only) resumes
+CONTACT_SAMPLING = ("threshold", "samples", "sampler", "sample_steps")
 SCHEDULES = ("linear", "cosine")
 SAMPLERS = ("ddpm", "ddim")
 
@@ -245,7 +248,7 @@ class ContactConfig:
         return self
 
 
-HAND_INITS = ("noisy_gt",)
+HAND_INITS = ("noisy_gt", "mediapipe")
 
 
 @dataclass(frozen=True)
@@ -253,10 +256,13 @@ class HandConfig:
     """Hand refinement from predicted contacts (paper Sec 4.4, Eq 9; model-spec §3.4) and its initial hands.
     The paper gives only the Chamfer term; everything else here is ours."""
 
-    # Initial hand. noisy_gt: the ground-truth hand with seeded noise scaled so that the mean MPJPE over the
-    # split is init_mpjpe (FrankMocap's 64.3 mm on HOI4D, the paper's Table 4); mediapipe: HandLandmarker on the
-    # view's RGB, lifted with its depth and fitted with hand.fit_to_keypoints (not built yet: issue 16).
-    inits: tuple[str, ...] = ("noisy_gt",)
+    # Initial hand. noisy_gt: the ground-truth hand with seeded noise scaled so that the mean MPJPE over the evaluated
+    # frames with contacts is init_mpjpe (FrankMocap's 64.3 mm on HOI4D, the paper's Table 4); mediapipe: HandLandmarker on the
+    # view's RGB, lifted with its depth and fitted with hand.fit_to_keypoints (model/hand_init.py); both are
+    # reported, each in its own table, never mixed.
+    inits: tuple[str, ...] = ("noisy_gt", "mediapipe")
+    mediapipe_depth: str = "stereo"  # the depth the landmarks are lifted with (stereo, as the point clouds)
+    mediapipe_confidence: float = 0.3  # MediaPipe's detection and presence thresholds
     init_mpjpe: float = 64.3         # mm
     # The noise's shape before scaling: per-axis translation (m), global rotation (rad, axis-angle, isotropic)
     # and finger Euler angles (rad), all Gaussian; one scale multiplies all three.
@@ -287,6 +293,10 @@ class HandConfig:
                 raise ConfigError(f"hand.inits: unknown {i!r} ({', '.join(HAND_INITS)})")
         if self.chamfer not in ("two_way", "points_to_hand"):
             raise ConfigError(f"hand.chamfer must be two_way or points_to_hand, got {self.chamfer!r}")
+        if self.mediapipe_depth not in ("stereo", "clean"):
+            raise ConfigError(f"hand.mediapipe_depth must be stereo or clean, got {self.mediapipe_depth!r}")
+        if not 0 < self.mediapipe_confidence < 1:
+            raise ConfigError(f"hand.mediapipe_confidence must be in (0, 1), got {self.mediapipe_confidence}")
         if not self.lr_trans > 0:
             raise ConfigError(f"hand.lr_trans must be > 0, got {self.lr_trans}")
         if self.iters < 0 or not self.lr > 0 or self.closest_k < 1 or self.min_contacts < 1:

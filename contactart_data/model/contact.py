@@ -209,16 +209,18 @@ class ContactHead(nn.Module):
 
 def contact_scores(pred: torch.Tensor, true: torch.Tensor, valid: torch.Tensor | None = None) -> dict[str, float]:
     """Per-point precision, recall, F1 and IoU (in %) of predicted vs true contact maps (bool, any shape),
-    counted over all points together (micro average); each is 100 where its denominator is 0 and the
-    prediction agrees (nothing predicted, nothing true)."""
+    counted over all points together (micro average). Where a denominator is 0: 100 when nothing is predicted
+    and nothing is true, else 0 (no prediction at all has precision 0, not 100)."""
     if valid is not None:
         pred, true = pred & valid, true & valid
     tp = int((pred & true).sum())
     fp = int((pred & ~true).sum())
     fn = int((~pred & true).sum())
 
+    agree = tp + fp + fn == 0                      # nothing predicted and nothing true
+
     def ratio(a: int, b: int) -> float:
-        return 100.0 * a / b if b else 100.0
+        return 100.0 * a / b if b else (100.0 if agree else 0.0)
 
     p, r = ratio(tp, tp + fp), ratio(tp, tp + fn)
     f1 = ratio(2 * tp, 2 * tp + fp + fn)

@@ -21,7 +21,13 @@ from contactart_data.conventions.seeds import stable_seed
 from contactart_data.conventions.slots import slot_names
 from contactart_data.errors import ContactArtError
 from contactart_data.model.checkpoint import CheckpointError, find_checkpoints, load_checkpoint
-from contactart_data.model.config import ConfigError, ModelConfig, PoseConfig, config_from_dict
+from contactart_data.model.config import (
+    CONTACT_SAMPLING,
+    ConfigError,
+    ModelConfig,
+    PoseConfig,
+    config_from_dict,
+)
 from contactart_data.model.contact import contact_scores
 from contactart_data.model.data import Samples, load_samples, true_contacts
 from contactart_data.model.estimator import PartPoseNet, predict, recover_poses, slot_members
@@ -43,7 +49,7 @@ PAPER_HOI4D = {
 
 
 # `--set` keys of the contact head that change only how it samples, not its weights.
-SAMPLING_KEYS = ("contact.threshold=", "contact.samples=", "contact.sampler=", "contact.sample_steps=")
+SAMPLING_KEYS = tuple(f"contact.{k}=" for k in CONTACT_SAMPLING)
 
 
 def slot_point_counts(batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -321,8 +327,8 @@ def _contact_markdown(results: dict[str, Any]) -> list[str]:
     for init in settings:
         cols = next(r["hands"]["settings"][init]["columns"] for r in cats.values() if "hands" in r)
         names = list(cols)
-        lines += ["", f"Hands, initial hand `{init}`, mean over contact frames (mm, camera frame; the paper's "
-                      f"Table 4 columns this checkpoint gives):", "",
+        lines += ["", f"Hands, initial hand `{init}`, mean over the frames with contacts and an initial hand (mm, "
+                      f"camera frame; the paper's Table 4 columns this checkpoint gives):", "",
                   "| Category | Metric | " + " | ".join(names) + " | frames |",
                   "|---" * (len(names) + 3) + "|"]
         for cat, r in cats.items():
@@ -332,7 +338,8 @@ def _contact_markdown(results: dict[str, Any]) -> list[str]:
             for i, metric in enumerate(("MPJPE", "MPVPE", "PA-MPJPE")):
                 vals = [h["columns"][n]["contact"][metric] for n in names]
                 cells = " | ".join("-" if v is None else f"{v:.1f}" for v in vals)
-                frames = f"{r['hands']['contact_frames']} of {r['hands']['frames']}" if i == 0 else ""
+                rate = f", detected {100 * h['detection_rate']:.0f}%" if "detection_rate" in h else ""
+                frames = f"{h['frames']} of {r['hands']['frames']}{rate}" if i == 0 else ""
                 lines.append(f"| {cat if i == 0 else ''} | {metric} | {cells} | {frames} |")
     return lines
 

@@ -6,7 +6,8 @@ or the Affine or Regression baseline, whichever `contact.head` it was trained wi
 true contact points: what refinement could reach with a perfect contact map). Metrics per frame in mm, camera
 frame: MPJPE (21 keypoints), MPVPE (all vertices), PA-MPJPE; reported as means over `contact` frames (at least
 one true contact point among the cloud's valid points, the frames where a contact prior has something to say)
-and over `all` frames.
+and over `all` frames, in both cases only frames with an initial hand (the MediaPipe setting has none where
+MediaPipe finds no hand: its `detection_rate` is reported beside).
 """
 
 from __future__ import annotations
@@ -59,9 +60,28 @@ def evaluate_hands(samples: Samples, config: ModelConfig, seg: torch.Tensor,
     out: dict[str, Any] = {"frames": len(samples), "contact_frames": int(contact_frames.sum()), "settings": {}}
     for init in hc.inits:
         started = time.time()
-        scale = calibrate_noise(layer, gt_pose, gt_shape, gt_trans, keys, hc)
-        p0, t0 = noisy_hands(gt_pose, gt_trans, keys, hc, scale, layer.model.side)
+        extra: dict[str, Any] = {}
+        if init == "noisy_gt":
+            # calibrated on the frames the table reports (those with contacts), so its Init column reads
+            # init_mpjpe
+            cal = np.nonzero(contact_frames)[0] if contact_frames.any() else np.arange(len(samples))
+            scale = calibrate_noise(layer, gt_pose[cal], gt_shape[cal], gt_trans[cal], [keys[i] for i in cal], hc)
+            p0, t0 = noisy_hands(gt_pose, gt_trans, keys, hc, scale, layer.model.side)
+            shape0 = t["hand_shape"]
+            detected = np.ones(len(samples), dtype=bool)
+            extra["noise_scale"] = scale
+        else:
+            from contactart_data.model.hand_init import mediapipe_hands
+
+            mp = mediapipe_hands(samples.dataset["path"], samples, layer.model, hc.mediapipe_depth,
+                                 hc.mediapipe_confidence)
+            p0, t0, detected = mp["pose"], mp["trans"], mp["detected"]
+            shape0 = torch.from_numpy(mp["shape"]).float()
+            extra["detection_rate"] = float(detected.mean())
+            extra["detection_rate_contact"] = float(detected[contact_frames].mean()) if contact_frames.any() else None
+            extra["seconds_per_frame_detect_fit"] = mp["seconds_per_frame"]
         pose0, trans0 = torch.from_numpy(p0).float(), torch.from_numpy(t0).float()
+        reported = contact_frames & detected
         columns: dict[str, dict[str, np.ndarray]] = {}
         seconds: dict[str, float] = {}
         sets = ["init", "closest"] + (["predicted"] if contact_map is not None else []) + ["gt_contacts"]
@@ -76,27 +96,31 @@ def evaluate_hands(samples: Samples, config: ModelConfig, seg: torch.Tensor,
                     transes.append(trans0[sl])
                     continue
                 if col == "closest":
-                    verts = pose_hands(layer, pose0[sl], t["hand_shape"][sl], trans0[sl])[0]
+                    verts = pose_hands(layer, pose0[sl], shape0[sl], trans0[sl])[0]
                     is_obj = (seg[sl] >= SEG_FIRST_PART) & valid[sl]
                     c, m = closest_points(verts.detach(), pts, is_obj, hc.closest_k)
                 else:
                     chosen = (contact_map[sl] > config.contact.threshold if col == "predicted" else true_c[sl])
                     c, m = _points_where(pts, chosen & valid[sl])
-                p, tr = refine_hands(layer, pose0[sl], t["hand_shape"][sl], trans0[sl], c, m, hc)
+                m = m & torch.from_numpy(detected[sl])[:, None]          # no initial hand: nothing to refine
+                p, tr = refine_hands(layer, pose0[sl], shape0[sl], trans0[sl], c, m, hc)
                 poses.append(p)
                 transes.append(tr)
             pose, trans = torch.cat(poses), torch.cat(transes)
-            errs = hand_errors(layer, pose, trans, t["hand_shape"], t["hand_pose"], t["hand_trans"], t["hand_shape"])
+            errs = hand_errors(layer, pose, trans, shape0, t["hand_pose"], t["hand_trans"], t["hand_shape"])
             columns[col] = errs
             seconds[col] = (time.time() - clock) / max(len(samples), 1)
         out["settings"][init] = {
-            "noise_scale": scale,
-            "columns": {col: {"contact": {k: float(v[contact_frames].mean()) if contact_frames.any() else None
+            **extra,
+            "frames": int(reported.sum()),
+            "columns": {col: {"contact": {k: float(v[reported].mean()) if reported.any() else None
                                           for k, v in errs.items()},
-                              "all": {k: float(v.mean()) for k, v in errs.items()},
+                              "all": {k: float(v[detected].mean()) if detected.any() else None
+                                      for k, v in errs.items()},
                               "seconds_per_frame": seconds[col]}
                         for col, errs in columns.items()},
-            "per_frame": {col: {k: v.round(3).tolist() for k, v in errs.items()} for col, errs in columns.items()},
+            "per_frame": {col: {k: [round(float(x), 3) if d else None for x, d in zip(v, detected, strict=True)]
+                                for k, v in errs.items()} for col, errs in columns.items()},
             "seconds": round(time.time() - started, 1),
         }
     return out

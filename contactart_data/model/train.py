@@ -23,7 +23,7 @@ from contactart_data._version import __version__
 from contactart_data.conventions.seeds import stable_seed
 from contactart_data.errors import ContactArtError
 from contactart_data.model.checkpoint import LAST, git_commit, save_checkpoint
-from contactart_data.model.config import ModelConfig, config_from_dict
+from contactart_data.model.config import CONTACT_SAMPLING, ModelConfig, config_from_dict
 from contactart_data.model.data import Samples, load_samples, mean_nocs_box, true_contacts
 from contactart_data.model.discriminator import BoxDiscriminator, adv_loss, d_loss
 from contactart_data.model.estimator import build_net, count_parameters, differentiable_boxes, pose_loss
@@ -64,6 +64,11 @@ def _resume(run_dir: Path, config: ModelConfig) -> tuple[Path | None, int, dict[
     # data.categories only says which categories one command trains; each category's run is the rest.
     mine, theirs = _flat(config.to_dict()), _flat(saved.to_dict())
     mine.pop("data.categories"), theirs.pop("data.categories")
+    # evaluation-only settings (the hand refinement, how the contact head samples) do not change a training run
+    eval_only = {f"contact.{k}" for k in CONTACT_SAMPLING}
+    for d in (mine, theirs):
+        for k in [k for k in d if k.startswith("hand.") or k in eval_only]:
+            d.pop(k)
     # a setting added to the package after the run started counts only when it is set away from its default
     defaults = _flat(ModelConfig().to_dict())
     for k in set(mine) - set(theirs):

@@ -33,7 +33,7 @@ contact:
   samples: 4                  # K generations averaged (paper: "multiple generations", after SegDiff)
   threshold: 0.5
 hand:
-  inits: [noisy_gt]           # the GT hand with noise scaled to FrankMocap's 64.3 mm (paper Tab 4); MediaPipe: not built
+  inits: [noisy_gt, mediapipe] # GT hand + noise scaled to FrankMocap's 64.3 mm (paper Tab 4); MediaPipe on the RGB
   init_mpjpe: 64.3
   iters: 100                  # Adam steps of the refinement
   chamfer: two_way            # paper Eq 9
