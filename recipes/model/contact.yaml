@@ -22,7 +22,8 @@ contact:
   head: diffusion             # paper: DDPM with an MLP noise network over [z, x_t, t] (Eq 7)
   weight: 1.0                 # lambda_diff (paper Eq 8: unspecified)
   radius: 0.02                # contact = object point within 2 cm of the hand surface (paper: "a threshold");
-                              # 5 mm leaves ~2% of frames with any contact in a partial cloud (docs/model.md)
+                              # at 5 mm only 2-16% of train5's training clouds hold any contact point, ~1.3 each;
+                              # at 2 cm 20-74%, 9-16 each (docs/model.md)
   hidden: 128
   layers: 3
   time_dim: 32
