@@ -15,7 +15,8 @@ from contactart_data.model.config import load_config
 @click.option("--category", "categories", multiple=True, help="Train only these categories (repeatable).")
 @click.option("--no-progress", is_flag=True, help="Plain log lines instead of a progress bar.")
 def train_cmd(config: str, overrides: tuple[str, ...], categories: tuple[str, ...], no_progress: bool) -> None:
-    """Train the part-pose estimator (or the ANCSH baseline), one model per category.
+    """Train the part-pose estimator (or the ANCSH baseline, or the estimator with a contact head), one model
+    per category.
 
     Checkpoints go to RUNS_DIR/NAME/CATEGORY/step-N/ with a `last` link (config, dataset snapshot, split,
     hand model, package version, git commit and val metrics beside the weights). Re-running the same command
@@ -26,6 +27,7 @@ def train_cmd(config: str, overrides: tuple[str, ...], categories: tuple[str, ..
       contactart train recipes/model/estimator.yaml
       contactart train recipes/model/estimator.yaml --category laptop --set train.steps=500
       contactart train recipes/model/ancsh.yaml --set data.dataset=data/train5 --set name=ancsh-b
+      contactart train recipes/model/contact.yaml --category laptop --set contact.head=regression --set name=contact-regression
     """
     from contactart_data.model.train import train
 
@@ -46,7 +48,8 @@ def train_cmd(config: str, overrides: tuple[str, ...], categories: tuple[str, ..
 @click.option("--points", default=None, type=int,
               help="Points per cloud (default: the checkpoint's; oracle: 1024).")
 @click.option("--set", "overrides", multiple=True, metavar="pose.KEY=VALUE",
-              help="Override pose recovery or TTA settings, e.g. --set pose.recovery=ransac; repeatable.")
+              help="Override pose recovery, TTA, hand refinement or contact sampling settings, e.g. "
+                   "--set pose.recovery=ransac or --set contact.threshold=0.1; repeatable.")
 @click.option("--tta", is_flag=True,
               help="Also evaluate after test-time adaptation with the checkpoint's discriminator (w/o and w/).")
 @click.option("--hands", is_flag=True,
@@ -71,7 +74,7 @@ def eval_cmd(checkpoint: str, dataset: str, split: str, at: str | None, categori
       contactart eval oracle data/train5 --at v1 --depth clean
       contactart eval runs/estimator data/train5 --split val --set pose.recovery=ransac --out runs/cmp
       contactart eval runs/estimator-adv data/train5 --at v1 --tta --set tta.steps=10
-      contactart eval runs/contact-diffusion data/train5 --at v1 --hands --set contact.samples=8
+      contactart eval runs/contact data/train5 --at v1 --hands --set contact.threshold=0.1
     """
     from pathlib import Path
 
