@@ -101,13 +101,18 @@ def load_samples(path: str, category: str, split: str, *, version: str | None, d
     return Samples(category, tensors, ids, meta)
 
 
+def valid_points(tensors: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(B, N) bool: the first n_valid points of each cloud (the rest repeat them)."""
+    n = tensors["points"].shape[1]
+    return torch.arange(n, device=tensors["points"].device)[None] < tensors["n_valid"][:, None]
+
+
 def true_contacts(tensors: dict[str, torch.Tensor], radius: float | None) -> torch.Tensor:
     """(B, N) bool: the ground-truth contact map of the valid points. radius None: the label set's `contact`
     (object points within its threshold of the hand surface); else the object points (`seg_slot` >= 2) whose
     clean point lies within `radius` m of the hand surface (`contact_dist`), a wider contact region than the
     label set's without relabelling."""
-    n = tensors["points"].shape[1]
-    valid = torch.arange(n, device=tensors["points"].device)[None] < tensors["n_valid"][:, None]
+    valid = valid_points(tensors)
     if radius is None:
         return tensors["contact"] & valid
     on_object = tensors["seg_slot"] >= SEG_FIRST_PART

@@ -29,7 +29,7 @@ from contactart_data.model.config import (
     config_from_dict,
 )
 from contactart_data.model.contact import contact_scores
-from contactart_data.model.data import Samples, load_samples, true_contacts
+from contactart_data.model.data import Samples, load_samples, true_contacts, valid_points
 from contactart_data.model.estimator import PartPoseNet, predict, recover_poses, slot_members
 from contactart_data.model.metrics import MIN_POINTS, TABLE_METRICS, average_row, pair_metrics, summarise
 
@@ -55,12 +55,6 @@ SAMPLING_KEYS = tuple(f"contact.{k}=" for k in CONTACT_SAMPLING)
 def slot_point_counts(batch: dict[str, torch.Tensor]) -> torch.Tensor:
     """(B, P): the points of each slot among the first n_valid (the rest repeat them)."""
     return slot_members(batch["seg_slot"], batch["slot_valid"].shape[1], batch["n_valid"]).sum(-1)
-
-
-def valid_points(batch: dict[str, torch.Tensor]) -> torch.Tensor:
-    """(B, N) bool: the first n_valid points of each cloud (the rest repeat them)."""
-    n = batch["points"].shape[1]
-    return torch.arange(n, device=batch["points"].device)[None] < batch["n_valid"][:, None]
 
 
 def _pairs(res: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:

@@ -22,7 +22,7 @@ from contactart_data.conventions.slots import SEG_FIRST_PART
 from contactart_data.hand.layer import HandLayer
 from contactart_data.hand.resolve import load_hand_model_for
 from contactart_data.model.config import ModelConfig
-from contactart_data.model.data import Samples, true_contacts
+from contactart_data.model.data import Samples, true_contacts, valid_points
 from contactart_data.model.hand_refine import (
     calibrate_noise,
     closest_points,
@@ -51,8 +51,7 @@ def evaluate_hands(samples: Samples, config: ModelConfig, seg: torch.Tensor,
     hc = config.hand
     layer = HandLayer(load_hand_model_for(samples.dataset["hand_model"]), dtype=torch.float32)
     t = samples.tensors
-    n = t["points"].shape[1]
-    valid = torch.arange(n)[None] < t["n_valid"][:, None]
+    valid = valid_points(t)
     true_c = true_contacts(t, config.contact.radius)
     contact_frames = true_c.any(-1).numpy()
     keys = list(zip(samples.ids["episode_id"], samples.ids["view"], samples.ids["frame"], strict=True))
