@@ -6,8 +6,9 @@ Each category: one scripted episode recorded on procedural instance 0, labelled 
 The baseline is a KD-tree query of the same posed samples against the hand's vertices (no triangles), the
 cheapest approximate distance; the ratio says what exact point-to-triangle distances cost on top of it.
 Point clouds: one laptop episode rendered with one 320x240 view (clean and D415 stereo depth, IR 424 wide),
-labelled with 1024 points per frame-view (the --pc-* options; smaller for a smoke run); the baseline is the bare back-projection and sampling of the same depth images
-(no crop, no labels, no GT), in the same run.
+labelled with 1024 points per frame-view (the --pc-* options; smaller for a smoke run); the baselines are the bare
+back-projection and sampling of the same depth images (no crop, no labels, no GT), in the same run, with the depth
+read frame by frame through zarr ("per-frame") and in one read_frames call ("block").
 """
 
 from __future__ import annotations
@@ -93,23 +94,31 @@ def pointclouds(tmp: Path, model, repeats: int, size: tuple[int, int] = (320, 24
     eid = ds.episode_ids()[0]
     ep = ds.episode(eid)
     K = np.asarray(ep.view_attrs("0")["intrinsics"])
-    print(f"{'point clouds':14s} {'depth':>6s} {'frames':>6s} {'labelled fv/s':>14s} {'backproject fv/s':>17s} {'ratio':>6s}")
+    # Two baselines, both measured in each repeat: "per-frame" reads each depth frame through zarr (`arr[t]`, the
+    # baseline of every figure before 2026-12-21); "block" reads the view's depth frames in one read_frames call
+    # (as the label stage itself now reads), so only the back-projection and sampling are left.
+    print(f"{'point clouds':14s} {'depth':>6s} {'frames':>6s} {'labelled fv/s':>14s} {'per-frame fv/s':>15s} "
+          f"{'ratio':>6s} {'block fv/s':>11s} {'ratio':>6s}")
     for kind, name in (("clean", "depth"), ("stereo", "stereo_depth")):
-        lab, base = [], []
+        lab, base, block = [], [], []
         for _ in range(repeats):
             t = time.perf_counter()
             _, arrays = label_view(ds, eid, "0", kind, points, 0.005, model)
             lab.append(len(arrays["points"]) / (time.perf_counter() - t))
-            rng = np.random.default_rng(0)
-            t = time.perf_counter()
-            depth = ep.array(f"views/0/{name}")
-            for f in range(depth.shape[0]):
-                img = depth[f]
-                pts = backproject(img, K)[img > 0]
-                pts[rng.choice(len(pts), points)]
-            base.append(depth.shape[0] / (time.perf_counter() - t))
-        a, b = statistics.median(lab), statistics.median(base)
-        print(f"{'laptop':14s} {kind:>6s} {len(arrays['points']):6d} {a:14.1f} {b:17.1f} {a / b:6.2f}")
+            for reads, out in (("per-frame", base), ("block", block)):
+                rng = np.random.default_rng(0)
+                t = time.perf_counter()
+                depth = ep.array(f"views/0/{name}")
+                if reads == "block":
+                    depth = ep.read_frames([f"views/0/{name}"], range(depth.shape[0]))[f"views/0/{name}"]
+                for f in range(depth.shape[0]):
+                    img = depth[f]
+                    pts = backproject(img, K)[img > 0]
+                    pts[rng.choice(len(pts), points)]
+                out.append(depth.shape[0] / (time.perf_counter() - t))
+        a, b, c = statistics.median(lab), statistics.median(base), statistics.median(block)
+        print(f"{'laptop':14s} {kind:>6s} {len(arrays['points']):6d} {a:14.1f} {b:15.1f} {a / b:6.2f} {c:11.1f} "
+              f"{a / c:6.2f}")
 
 
 if __name__ == "__main__":

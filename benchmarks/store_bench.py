@@ -83,24 +83,32 @@ def raw_disk(folder: Path, mbytes: int = 256) -> tuple[float, float]:
 
 
 class FrameViews(TorchDataset):
-    """One sample = rgb + depth + segmentation of one (view, frame); the store opens lazily per worker."""
+    """One sample = rgb + depth + segmentation of one (view, frame); the store opens lazily per worker.
 
-    def __init__(self, path: str, episode: str, views: list[str], n_frames: int):
-        self.path, self.episode = path, episode
+    reader "zarr": the zarr array handles (`arr[t]`, as before 2026-12-21); "frames": `EpisodeReader.read_frames`
+    (one byte-range request per array, all three in one call, decoded without zarr: store/shards.py)."""
+
+    def __init__(self, path: str, episode: str, views: list[str], n_frames: int, reader: str = "zarr"):
+        self.path, self.episode, self.reader = path, episode, reader
         self.index = [(v, t) for v in views for t in range(n_frames)]
         self._arrays = None
+        self._ep = None
 
     def __len__(self) -> int:
         return len(self.index)
 
     def _open(self):
         ep = Dataset.open(self.path).episode(self.episode)
+        self._ep = ep
         return {(v, k): ep.array(f"views/{v}/{k}") for v, _ in self.index for k in ("rgb", "depth", "segmentation")}
 
     def __getitem__(self, i: int):
         if self._arrays is None:
             self._arrays = self._open()
         v, t = self.index[i]
+        if self.reader == "frames":
+            got = self._ep.read_frames([f"views/{v}/{k}" for k in ("rgb", "depth", "segmentation")], t)
+            return {k: torch.from_numpy(a) for k, a in zip(("rgb", "depth", "segmentation"), got.values(), strict=True)}
         return {k: torch.from_numpy(self._arrays[(v, k)][t]) for k in ("rgb", "depth", "segmentation")}
 
 
@@ -251,6 +259,8 @@ def one_run(folder: Path, n_frames: int, n_views: int, seed: int) -> dict:
     fv = FrameViews(str(path), "ep0", view_ids, n_frames)
     order = rng.permutation(len(fv)).tolist()
     reads = {w: read_rate(fv, w, order * (1 if w == 0 else 2)) for w in (0, 1, 2)}
+    fast = FrameViews(str(path), "ep0", view_ids, n_frames, reader="frames")
+    reads.update({f"frames{w}": read_rate(fast, w, order * (1 if w == 0 else 2)) for w in (0, 1, 2)})
     raw_order = [fv.index[i] for i in order]
     ceiling = raw_chunk_rate(path, ds, "ep0", view_ids, raw_order)
     flat_files, flat_read = unsharded_variant(folder, views, n_frames, raw_order)
@@ -262,6 +272,9 @@ def one_run(folder: Path, n_frames: int, n_views: int, seed: int) -> dict:
         "read0": reads[0],
         "read1": reads[1],
         "read2": reads[2],
+        "frames0": reads["frames0"],
+        "frames1": reads["frames1"],
+        "frames2": reads["frames2"],
         "ceiling": ceiling,
         "unsharded_files": flat_files,
         "unsharded_read0": flat_read,
@@ -309,6 +322,9 @@ def main() -> None:
         ("read samples/s, 0 workers vs decode ceiling", med["read0"], med["ceiling"]),
         ("read samples/s, 1 worker vs decode ceiling", med["read1"], med["ceiling"]),
         ("read samples/s, 2 workers vs 2x decode ceiling", med["read2"], 2 * med["ceiling"]),
+        ("read_frames samples/s, 0 workers vs ceiling", med["frames0"], med["ceiling"]),
+        ("read_frames samples/s, 1 worker vs ceiling", med["frames1"], med["ceiling"]),
+        ("read_frames samples/s, 2 workers vs 2x ceiling", med["frames2"], 2 * med["ceiling"]),
         ("read MB/s, 2 workers vs raw disk cold read",
          med["read2"] * W * H * 9 / 1e6, med["disk_read_MBps"]),
     ]

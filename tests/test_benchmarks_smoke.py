@@ -21,7 +21,7 @@ SMOKE = {
     "label_bench.py": (
         ["--categories", "laptop", "--repeats", "1", "--pc-width", "64", "--pc-height", "48",
          "--pc-stereo-width", "128", "--pc-points", "128"],
-        r"^laptop\s+stereo\s+\d+\s+[\d.]+\s+[\d.]+\s+\d+\.\d\d$",
+        r"^laptop\s+stereo\s+\d+\s+[\d.]+\s+[\d.]+\s+\d+\.\d\d\s+[\d.]+\s+\d+\.\d\d$",
     ),
     "loader_bench.py": (
         ["--store", "{store}", "--points", "256", "--repeats", "1", "--epochs", "2", "--workers", "0",
@@ -52,7 +52,7 @@ SMOKE = {
     # Its smallest settings (W x H is fixed at 640x480): about 20 s, the slowest of these.
     "store_bench.py": (
         ["--frames", "2", "--views", "1", "--repeats", "1", "--dir", "{tmp}"],
-        r"^write MB/s .*\s\d+\.\d\d$",
+        r"^read_frames samples/s, 2 workers .*\s\d+\.\d\d$",
     ),
     "synthetic_store.py": (
         ["{tmp}/demo", "--episodes", "1"],

@@ -80,3 +80,19 @@ def test_every_loader_reads_the_fixture(old_store):
             arr = np.asarray(value)
             if arr.dtype.kind == "f":
                 assert np.isfinite(arr).all(), key
+
+
+def test_fast_frame_reads_match_zarr_on_the_fixture(old_store):
+    """`read_frames` (store/shards.py, 2026-12-21) reads the fixture's view arrays, written before it existed,
+    to exactly what zarr reads."""
+    ds = Dataset.open(old_store)
+    (eid,) = ds.episode_ids()
+    ep = ds.episode(eid)
+    n = int(ep.attrs["n_frames"])
+    names = [f"views/0/{k}" for k in ep.view_arrays("0")]
+    assert ep.read_frames(names, 0).keys() == set(names)
+    for frames in (0, n - 1, list(range(n)), [n - 1, 0]):
+        got = ep.read_frames(names, frames)
+        for name in names:
+            ref = ep.read(name, frames) if isinstance(frames, int) else np.stack([ep.read(name, t) for t in frames])
+            assert got[name].dtype == ref.dtype and got[name].tobytes() == ref.tobytes(), (name, frames)

@@ -52,6 +52,25 @@ def vertex_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     return out
 
 
+# Metres added to the bound a candidate face's centroid must lie within: rounding may only add faces, never drop
+# one that could hold the minimum (an added face never changes the minimum).
+CENTROID_SLACK = 1e-6
+
+
+_EDGES: list[tuple[np.ndarray, np.ndarray]] = []  # mesh_edges: (faces, edges) of the last mesh
+
+
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges [E, 2] (sorted vertex pairs) of a triangle mesh's faces [F, 3]; the last mesh's
+    are kept, since a label run asks for the same hand's every frame."""
+    if _EDGES and _EDGES[0][0].shape == faces.shape and np.array_equal(_EDGES[0][0], faces):
+        return _EDGES[0][1]
+    sides = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges = np.unique(np.sort(sides, axis=1), axis=0)
+    _EDGES[:] = [(faces.copy(), edges)]
+    return edges
+
+
 def point_mesh_distance(
     points: np.ndarray,
     vertices: np.ndarray,
@@ -75,34 +94,45 @@ def point_mesh_distance(
     if near.size == 0:
         return dist, exact
     nearest = np.full(len(points), np.inf)
-    nearest[near], _ = cKDTree(vertices).query(points[near])
-    tri = vertices[faces]
+    # An unbalanced, non-compact tree builds in 2/3 of the time and finds the same nearest vertex at the same
+    # distance (the tree's shape decides only which vertices it visits).
+    nearest[near], _ = cKDTree(vertices, balanced_tree=False, compact_nodes=False).query(points[near])
     # Every surface point lies within the longest edge of a vertex, so (nearest vertex - longest edge) is a
-    # lower bound: points where even that exceeds exact_within need no exact distance.
-    max_edge = float(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max())
+    # lower bound: points where even that exceeds exact_within need no exact distance. Each edge once (a hand's
+    # 3678 edges instead of 3 x 2452 face sides), squared, one sqrt: the same float as the norm of every side.
+    edges = mesh_edges(faces)
+    d = vertices[edges[:, 0]] - vertices[edges[:, 1]]
+    max_edge = float(np.sqrt((d * d).sum(-1).max()))
     dist[near] = np.maximum(nearest[near] - max_edge, dist[near])
     idx = near[nearest[near] <= exact_within + max_edge]
     exact[idx] = True
     if idx.size == 0:
         return dist, exact
-    centroids = tri.mean(axis=1)
-    # Every point of a triangle lies within `reach` of its centroid, so the closest triangle's centroid is within
-    # (true distance + reach) <= (nearest vertex distance + reach). The k nearest centroids cover that radius
-    # unless the k-th is nearer; those few points get a radius query.
-    reach = float(np.linalg.norm(tri - centroids[:, None, :], axis=2).max())
-    tree = cKDTree(centroids)
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    centroids = (a + b + c) / 3  # bit for bit vertices[faces].mean(axis=1)
+    # Every point of triangle i lies within its radius r_i (<= reach) of its centroid, so the closest triangle's
+    # centroid is within (true distance + reach) <= (nearest vertex distance + reach). The k nearest centroids
+    # cover that radius unless the k-th is nearer; those few points get a radius query. Of the candidates, a
+    # face whose centroid is farther than (nearest vertex + r_i) is farther than the nearest vertex, cannot hold
+    # the minimum, and is dropped (`_within`): the distances stay bit for bit what a pass over all would give.
+    sq = [((x - centroids) ** 2).sum(-1) for x in (a, b, c)]
+    radius = np.sqrt(np.maximum(np.maximum(sq[0], sq[1]), sq[2]))
+    reach = float(radius.max())
+    bound = nearest[idx] + reach
+    tree = cKDTree(centroids, balanced_tree=False, compact_nodes=False)
     k = min(k, len(faces))
     knn_d, knn_i = tree.query(points[idx], k=k)
     knn_d, knn_i = knn_d.reshape(len(idx), k), knn_i.reshape(len(idx), k)
-    best = _min_over_faces(points[idx], vertices, faces, knn_i)
-    short = np.flatnonzero(knn_d[:, -1] < nearest[idx] + reach)
+    best = _min_over_faces(points[idx], vertices, faces, _within(knn_i, knn_d, nearest[idx], radius))
+    short = np.flatnonzero(knn_d[:, -1] < bound)
     if short.size and k < len(faces):
         # A second, wider vectorised pass; a radius query only for what is left.
         k2 = min(4 * k, len(faces))
         d2, i2 = tree.query(points[idx[short]], k=k2)
         d2, i2 = d2.reshape(len(short), k2), i2.reshape(len(short), k2)
-        best[short] = _min_over_faces(points[idx[short]], vertices, faces, i2)
-        short = short[d2[:, -1] < nearest[idx[short]] + reach]
+        best[short] = _min_over_faces(points[idx[short]], vertices, faces,
+                                      _within(i2, d2, nearest[idx[short]], radius))
+        short = short[d2[:, -1] < bound[short]]
     for j in short:
         ball = tree.query_ball_point(points[idx[j]], nearest[idx[j]] + reach)
         best[j] = _min_over_faces(points[idx[j]][None], vertices, faces, np.asarray(ball)[None])[0]
@@ -110,13 +140,34 @@ def point_mesh_distance(
     return dist, exact
 
 
+def _within(cand: np.ndarray, centroid_dist: np.ndarray, nearest: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Candidate faces [M,K] with those that cannot hold the minimum set to -1: face i's centroid is farther than
+    nearest [M] (the nearest vertex's distance) + its radius [F] (its points' largest distance to the centroid).
+
+    Such a face is farther than the nearest vertex, so dropping it leaves every distance bit for bit as it was;
+    of 96 candidates a few tens remain. The nearest centroid always stays, and CENTROID_SLACK keeps rounding from
+    dropping a face at the bound."""
+    keep = centroid_dist <= nearest[:, None] + radius[cand] + CENTROID_SLACK
+    keep[:, 0] = True
+    return np.where(keep, cand, -1)
+
+
 def _min_over_faces(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, cand: np.ndarray) -> np.ndarray:
-    """Smallest distance from each point [M,3] to its candidate faces [M,K] (-1 = none)."""
-    m, kk = cand.shape
-    valid = cand >= 0
-    tri = vertices[faces[np.where(valid, cand, 0)]]  # [M, K, 3, 3]
-    p = np.repeat(points[:, None, :], kk, axis=1).reshape(-1, 3)
-    tri = tri.reshape(-1, 3, 3)
+    """Smallest distance from each point [M,3] to its candidate faces [M,K] (-1 = none; inf without any)."""
+    rows, cols = np.nonzero(cand >= 0)
+    return _min_over_pairs(points, vertices, faces, rows, cand[rows, cols])
+
+
+def _min_over_pairs(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, rows: np.ndarray,
+                    cand: np.ndarray) -> np.ndarray:
+    """Smallest distance from each point [M,3] to the faces `cand` [P] paired with it by `rows` [P] (sorted);
+    inf for a point without any."""
+    tri = vertices[faces[cand]]  # [P, 3, 3]
+    p = points[rows]
     closest = closest_point_on_triangles(p, tri[:, 0], tri[:, 1], tri[:, 2])
-    d = np.linalg.norm(p - closest, axis=1).reshape(m, kk)
-    return np.where(valid, d, np.inf).min(axis=1)
+    d = np.linalg.norm(p - closest, axis=1)
+    out = np.full(len(points), np.inf)
+    if len(d):
+        starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+        out[rows[starts]] = np.minimum.reduceat(d, starts)
+    return out

@@ -65,6 +65,18 @@ def backproject(
     return points @ world_from_cv[:3, :3].T + world_from_cv[:3, 3]
 
 
+def backproject_pixels(
+    depth: np.ndarray, v: np.ndarray, u: np.ndarray, intrinsics: np.ndarray
+) -> np.ndarray:
+    """Camera-frame points [N, 3] at pixels (row v [N], column u [N]) of a z-depth image [H, W]: bit for bit
+    `backproject(depth, intrinsics)[v, u]`, the same float64 operations on N pixels instead of H x W (the label
+    stage keeps 1024 of 76800 pixels at 320 x 240)."""
+    d = depth[v, u]
+    x = (u + 0.5 - intrinsics[0, 2]) / intrinsics[0, 0] * d
+    y = (v + 0.5 - intrinsics[1, 2]) / intrinsics[1, 1] * d
+    return np.stack([x, y, d], axis=-1)
+
+
 def project(
     points: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:

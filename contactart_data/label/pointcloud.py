@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from contactart_data.contact.distance import point_mesh_distance
-from contactart_data.conventions.camera import backproject
+from contactart_data.conventions.camera import backproject_pixels
 from contactart_data.conventions.frames import pose_from_pq
 from contactart_data.conventions.nocs import box_corners, part_pose, points_to_nocs
 from contactart_data.conventions.slots import SEG_FIRST_PART, SEG_HAND
@@ -87,8 +87,8 @@ def label_frame(
     if len(pix) >= n_points:
         chosen = np.sort(chosen)
     v, u = np.divmod(chosen, w)
-    cam_points = backproject(depth, intrinsics)[v, u]
-    clean_cam = backproject(clean_depth, intrinsics)[v, u]
+    cam_points = backproject_pixels(depth, v, u, intrinsics)
+    clean_cam = backproject_pixels(clean_depth, v, u, intrinsics)
     world_from_cam = np.linalg.inv(extrinsics)
     clean_world = clean_cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
     labels = seg[v, u].astype(np.int16)

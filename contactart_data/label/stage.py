@@ -148,18 +148,32 @@ def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_point
     links = ep.attrs["link_names"]
     K = np.asarray(vattrs["intrinsics"], dtype=np.float64)
     E = np.asarray(vattrs["extrinsics"], dtype=np.float64)
-    seg_a, clean_a = ep.lazy(f"views/{view}/segmentation"), ep.lazy(f"views/{view}/depth")
-    depth_a = ep.lazy(f"views/{view}/stereo_depth") if depth_kind == "stereo" else clean_a
-    link_pose, qpos = ep["sim/link_pose"], ep["sim/qpos"]
-    pose, shape, trans = ep["sim/hand_pose"], ep["sim/hand_shape"], ep["sim/hand_trans"]
-    keypoints = ep["sim/hand_keypoints"]
+    images = [f"views/{view}/segmentation", f"views/{view}/depth"]
+    if depth_kind == "stereo":
+        images.append(f"views/{view}/stereo_depth")
+    sim = ep.read_arrays([f"sim/{a}" for a in ("link_pose", "qpos", "hand_pose", "hand_shape", "hand_trans",
+                                               "hand_keypoints")])  # one request for all six
+    link_pose, qpos = sim["sim/link_pose"], sim["sim/qpos"]
+    pose, shape, trans = sim["sim/hand_pose"], sim["sim/hand_shape"], sim["sim/hand_trans"]
+    keypoints = sim["sim/hand_keypoints"]
     verts = hand_vertices(model, pose, shape, trans)
     wrist = rest_wrist(model, shape)
     seed = stable_seed(episode_id, view, depth_kind, n_points)
     rng = np.random.default_rng(seed)
     frames = []
-    for t in range(int(ep.attrs["n_frames"])):
-        cloud = label_frame(seg=seg_a[t], clean_depth=clean_a[t], depth=depth_a[t], intrinsics=K, extrinsics=E,
+    n_frames = int(ep.attrs["n_frames"])
+    # Frames are read a shard at a time (32 frames, docs/format.md; ~100 MB at 640 x 480) by read_frames: one
+    # request per array and shard, where reading frame by frame through zarr cost half of this stage's time (8.5
+    # of 17 ms a 320 x 240 frame-view; 1.3 ms for the three arrays of a frame now).
+    arr = ep.array(images[0])
+    block_len = int((arr.shards or arr.chunks)[0])
+    for t in range(n_frames):
+        if t % block_len == 0:
+            block = ep.read_frames(images, range(t, min(t + block_len, n_frames)))
+            seg_b, clean_b = block[images[0]], block[images[1]]
+            depth_b = block[images[2]] if depth_kind == "stereo" else clean_b
+        i = t % block_len
+        cloud = label_frame(seg=seg_b[i], clean_depth=clean_b[i], depth=depth_b[i], intrinsics=K, extrinsics=E,
                             link_pose_t=link_pose[t], meta=meta, link_names=links, hand_verts=verts[t],
                             hand_faces=np.asarray(model.f), n_points=n_points, threshold=threshold, rng=rng)
         gt = frame_ground_truth(extrinsics=E, link_pose_t=link_pose[t], meta=meta, link_names=links,

@@ -504,11 +504,10 @@ class FrameDataset(_StoreDataset):
 
     def _images(self, k: int, view: str, t: int) -> dict[str, np.ndarray]:
         ep = self._episode(k)
-        out = {}
-        for key in self.keys:
-            img = ep.read(f"views/{view}/{key}", t)
-            out[key] = img.astype(np.int64) if key == "segmentation" else img
-        return out
+        # One call for the frame's images: byte-range reads without zarr's per-chunk machinery (store/shards.py).
+        got = ep.read_frames([f"views/{view}/{key}" for key in self.keys], t)
+        return {key: (img.astype(np.int64) if key == "segmentation" else img)
+                for key, img in zip(self.keys, got.values(), strict=True)}
 
     def __getitem__(self, idx: int) -> dict[str, Any]:
         k, v, t = (int(x) for x in self.samples[idx])
@@ -545,9 +544,10 @@ class SequenceDataset(PointCloudDataset):
             steps = [self.transform(st, self._rng(idx)) for st in steps]
         if self._images_for:
             ep = self._episode(k)
-            for f, st in zip(frames, steps, strict=True):
-                for key in self._images_for:
-                    st[key] = ep.read(f"views/{v}/{key}", int(f))
+            images = ep.read_frames([f"views/{v}/{key}" for key in self._images_for], [int(f) for f in frames])
+            for i, st in enumerate(steps):
+                for key, stack in zip(self._images_for, images.values(), strict=True):
+                    st[key] = stack[i]
         names = [x for x in steps[0] if not x.startswith("_") and (self.keys is None or x in self.keys)]
         s: dict[str, Any] = {x: np.stack([st[x] for st in steps]) for x in names}
         s["window_frames"] = frames

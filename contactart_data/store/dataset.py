@@ -15,7 +15,7 @@ import re
 import shutil
 import tarfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -40,6 +40,7 @@ from contactart_data.conventions.splits import (
     splits_attr,
 )
 from contactart_data.errors import ContactArtError, MissingArrayError, SchemaError, StoreError
+from contactart_data.store import shards
 from contactart_data.store.location import Location, S3Location, parse_location
 from contactart_data.store.schema import (
     SCHEMA_VERSION,
@@ -348,6 +349,8 @@ class EpisodeReader:
         self.dataset = dataset  # the dataset's path, for messages
         self.attrs = dict(group.attrs)
         self._arrays: dict[str, zarr.Array] = {}
+        self._layouts: dict[str, shards.FrameLayout | None] = {}
+        self._shard_index: dict[tuple[str, int], np.ndarray] = {}  # read_frames: kept for read-only snapshots
 
     def array(self, name: str) -> zarr.Array:
         """The zarr array at `name`; handles are cached. MissingArrayError when there is none."""
@@ -386,6 +389,114 @@ class EpisodeReader:
         through zarr. A label set of 17 arrays reads in ~5 ms instead of ~50 ms one array at a time
         (benchmarks/loader_bench.py)."""
         return _read_whole(self._group, self.episode_id, tuple(names), self.dataset)
+
+    def read_frames(self, names: Sequence[str], frames: int | Sequence[int],
+                    out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        """Frames of several [T, ...] arrays: {name: values}, equal to `self.read(name, t)` for an int t, and to
+        those stacked [len(frames), ...] for a sequence of frames. `out` may give arrays to decode into.
+
+        A rendered view's arrays (sharded, one frame a chunk: docs/format.md) are read with one byte-range
+        request per frame and array, all in one call to the store, CRC-checked and Blosc-decoded here
+        (store/shards.py); a shard's index is fetched once per reader. A full 640 x 480 frame-view (rgb, depth,
+        segmentation) reads several times faster than through zarr (docs/benchmarks.md, "Store"). Any other
+        layout, a chunk never written, and a chunk that fails its checksum or decode go through `read`, so
+        values and one-line errors are exactly its own."""
+        single = isinstance(frames, int | np.integer)
+        ts = [int(frames)] if single else [int(t) for t in frames]
+        result: dict[str, np.ndarray] = {}
+        fast: list[tuple[str, shards.FrameLayout]] = []
+        for name in names:
+            arr = self.array(name)
+            if name not in self._layouts:
+                self._layouts[name] = shards.layout_of(arr)
+            layout = self._layouts[name]
+            n = arr.shape[0] if arr.shape else 0
+            if layout is None or layout.shape != arr.shape or not all(-n <= t < n for t in ts):
+                result[name] = self._read_slow(name, ts, single)
+            else:
+                fast.append((name, layout))
+        if fast:
+            result.update(self._read_fast(fast, ts, single, out or {}))
+        return {n: result[n] for n in names}
+
+    def _read_slow(self, name: str, ts: list[int], single: bool) -> np.ndarray:
+        if single:
+            return self.read(name, ts[0])
+        return np.stack([self.read(name, t) for t in ts]) if ts else self.read(name, slice(0, 0))
+
+    def _read_fast(self, fast: list[tuple[str, shards.FrameLayout]], ts: list[int], single: bool,
+                   out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        from zarr.abc.store import RangeByteRequest, SuffixByteRequest
+        from zarr.core.buffer import default_buffer_prototype
+        from zarr.core.sync import sync
+
+        store, base = self._group.store_path.store, self._group.store_path.path
+        proto = default_buffer_prototype()
+        keep = bool(getattr(getattr(store, "session", None), "read_only", False))
+        frames = {name: [t % lay.shape[0] for t in ts] for name, lay in fast}  # negative frames count from the end
+        cached = self._shard_index
+        need = sorted({key for name, lay in fast for t in frames[name]
+                       if (key := (name, t // lay.frames_per_shard)) not in cached})
+        if need:
+            layouts = dict(fast)
+            requests = []
+            for name, shard in need:
+                lay = layouts[name]
+                where = SuffixByteRequest(lay.index_bytes) if lay.index_at_end else RangeByteRequest(0, lay.index_bytes)
+                requests.append((f"{base}/{name}/{lay.shard_key(shard)}", where))
+            blobs = sync(store.get_partial_values(proto, requests))
+            for key, blob in zip(need, blobs, strict=True):
+                index = None if blob is None else shards.parse_index(layouts[key[0]], blob.as_numpy_array())
+                if index is not None:
+                    self._shard_index[key] = index
+        result: dict[str, np.ndarray] = {}
+        slow: set[str] = set()
+        requests, targets = [], []
+        for name, lay in fast:
+            frame_shape = (len(ts), *lay.shape[1:])
+            dest = out.get(name)
+            if dest is None:
+                dest = np.empty(frame_shape, lay.dtype)
+            elif (dest.dtype != lay.dtype or dest.size != int(np.prod(frame_shape))
+                  or not dest.flags.c_contiguous or not dest.flags.writeable):
+                raise ValueError(f"read_frames: out[{name!r}] must be a writeable C-contiguous {lay.dtype} array of "
+                                 f"shape {frame_shape[1:] if single else frame_shape}")
+            ranges = []
+            for t in frames[name]:
+                index = self._shard_index.get((name, t // lay.frames_per_shard))
+                ranges.append(None if index is None else shards.chunk_range(index, t % lay.frames_per_shard))
+            if any(r is None for r in ranges):  # a shard or chunk never written (fill values), or a bad index
+                slow.add(name)
+                continue
+            view = dest.reshape(frame_shape)  # a view: dest is C-contiguous
+            groups: dict[int, list[tuple[np.ndarray, int, int]]] = {}
+            for i, (t, (start, stop)) in enumerate(zip(frames[name], ranges, strict=True)):
+                groups.setdefault(t // lay.frames_per_shard, []).append((view[i], start, stop))
+            for shard, parts in groups.items():
+                key = f"{base}/{name}/{lay.shard_key(shard)}"
+                lo, hi = min(p[1] for p in parts), max(p[2] for p in parts)
+                if len(parts) > 1 and hi - lo <= 2 * sum(p[2] - p[1] for p in parts):
+                    # Several frames of one shard that lie close together (a block of frames, as the label stage
+                    # reads): one request for their span; icechunk costs ~0.2-0.4 ms a request here.
+                    requests.append((key, RangeByteRequest(lo, hi)))
+                    targets.append((name, lay, [(d, a - lo, b - lo) for d, a, b in parts]))
+                else:
+                    for d, a, b in parts:
+                        requests.append((key, RangeByteRequest(a, b)))
+                        targets.append((name, lay, [(d, 0, b - a)]))
+            result[name] = dest if not single or out.get(name) is not None else dest[0]
+        blobs = sync(store.get_partial_values(proto, requests)) if requests else []
+        for (name, lay, parts), blob in zip(targets, blobs, strict=True):
+            if name in slow:
+                continue
+            data = None if blob is None else blob.as_numpy_array()
+            if data is None or not all(shards.decode_frame(lay, data[a:b], d) for d, a, b in parts):
+                slow.add(name)
+        for name in slow:
+            result[name] = self._read_slow(name, ts, single)  # zarr reads it: its values (fill) or its error
+        if not keep:
+            self._shard_index.clear()
+        return result
 
     def has_array(self, name: str) -> bool:
         """Whether the episode has an array at `name`."""

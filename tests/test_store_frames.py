@@ -1,0 +1,144 @@
+"""`EpisodeReader.read_frames` (store/shards.py): frames of a rendered view's sharded arrays read without zarr's
+per-chunk machinery must be exactly what `read` gives, fail exactly as `read` fails, and fall back to zarr for
+every layout it does not handle."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from contactart_data.errors import StoreError
+from contactart_data.store import Dataset
+
+IMAGES = ("rgb", "depth", "segmentation", "stereo_depth")
+
+
+def _reference(ep, name: str, frames):
+    if isinstance(frames, int):
+        return ep.read(name, frames)
+    return np.stack([ep.read(name, t) for t in frames]) if len(frames) else ep.read(name, slice(0, 0))
+
+
+def test_read_frames_equals_read_for_every_view_array_and_selection(small_dataset):
+    ds = Dataset.open(small_dataset)
+    for eid in ds.episode_ids():
+        ep = ds.episode(eid)
+        n = int(ep.attrs["n_frames"])
+        for view in ep.view_ids():
+            names = [f"views/{view}/{k}" for k in IMAGES]
+            for frames in (0, n - 1, -1, -n, [n - 1, 0, 3], list(range(n)), range(2, n, 3), [4, 4], []):
+                got = ep.read_frames(names, frames)
+                assert list(got) == names
+                for name in names:
+                    ref = _reference(ep, name, list(frames) if isinstance(frames, range) else frames)
+                    assert got[name].dtype == ref.dtype and got[name].shape == ref.shape, (name, frames)
+                    assert got[name].tobytes() == ref.tobytes(), (name, frames)
+
+
+def test_rendered_views_take_the_fast_path(small_dataset, monkeypatch):
+    """No zarr read for a rendered view's frames: the speed of read_frames must not silently fall back."""
+    ds = Dataset.open(small_dataset)
+    ep = ds.episode(ds.episode_ids()[0])
+    names = [f"views/0/{k}" for k in IMAGES]
+    ref = {name: ep.read(name, 1) for name in names}
+
+    def no_zarr(name, selection=Ellipsis):
+        raise AssertionError(f"read_frames went through zarr for {name}")
+
+    monkeypatch.setattr(ep, "read", no_zarr)
+    got = ep.read_frames(names, 1)
+    assert all(np.array_equal(got[n], ref[n]) for n in names)
+    ep.read_frames(names, [0, 1, 2])
+
+
+def test_read_frames_falls_back_to_zarr_for_other_layouts_and_bad_indices(small_dataset):
+    """sim arrays (one chunk per array, not sharded) read through zarr; out-of-range frames raise read's error."""
+    ds = Dataset.open(small_dataset)
+    ep = ds.episode(ds.episode_ids()[0])
+    n = int(ep.attrs["n_frames"])
+    got = ep.read_frames(["sim/qpos", "sim/hand_pose", "views/0/depth"], [1, 2])
+    for name in ("sim/qpos", "sim/hand_pose", "views/0/depth"):
+        assert np.array_equal(got[name], np.stack([ep.read(name, 1), ep.read(name, 2)]))
+    with pytest.raises(IndexError):
+        ep.read("views/0/depth", n)
+    with pytest.raises(IndexError):
+        ep.read_frames(["views/0/depth"], n)
+    with pytest.raises(StoreError, match="has no array views/0/nothing"):
+        ep.read_frames(["views/0/nothing"], 0)
+
+
+def test_read_frames_decodes_into_given_buffers(small_dataset):
+    ds = Dataset.open(small_dataset)
+    ep = ds.episode(ds.episode_ids()[0])
+    ref = ep.read("views/0/rgb", 3)
+    out = np.zeros_like(ref)
+    got = ep.read_frames(["views/0/rgb"], 3, out={"views/0/rgb": out})
+    assert got["views/0/rgb"] is out and np.array_equal(out, ref)
+    block = np.zeros((2, *ref.shape), ref.dtype)
+    ep.read_frames(["views/0/rgb"], [3, 5], out={"views/0/rgb": block})
+    assert np.array_equal(block[0], ref) and np.array_equal(block[1], ep.read("views/0/rgb", 5))
+    with pytest.raises(ValueError, match="out\\['views/0/rgb'\\] must be a writeable C-contiguous uint8"):
+        ep.read_frames(["views/0/rgb"], 3, out={"views/0/rgb": np.zeros(ref.shape, np.float32)})
+    with pytest.raises(ValueError, match="C-contiguous"):
+        ep.read_frames(["views/0/rgb"], [3, 5], out={"views/0/rgb": np.zeros((*ref.shape, 2), ref.dtype)[..., 0]})
+
+
+def _file_holding(store: Path, key: str) -> Path:
+    """The chunk file under store/chunks whose bytes are those of `key` (icechunk stores native chunks as is)."""
+    import icechunk
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.sync import sync
+
+    session = icechunk.Repository.open(icechunk.local_filesystem_storage(str(store))).readonly_session(branch="main")
+    raw = sync(session.store.get(key, default_buffer_prototype())).to_bytes()
+    hits = [f for f in (store / "chunks").iterdir() if f.stat().st_size == len(raw) and f.read_bytes() == raw]
+    assert len(hits) == 1, (key, len(hits))
+    return hits[0]
+
+
+def test_damaged_frame_fails_read_frames_with_reads_one_line_error(small_dataset, tmp_path):
+    """One byte flipped in one stored depth frame: read_frames of that frame raises the one-line StoreError that
+    `read` raises (naming dataset, episode, array and chunk); every other frame, and the shard index kept from
+    before, still read."""
+    store = tmp_path / "store"
+    shutil.copytree(small_dataset, store)
+    ds = Dataset.open(store)
+    episode = ds.episode_ids()[0]
+    n = int(ds.episode(episode).attrs["n_frames"])
+    shard = _file_holding(store, f"episodes/{episode}/views/1/depth/c/0/0/0")
+    data = bytearray(shard.read_bytes())
+    index = np.frombuffer(bytes(data[-(16 * n + 4):-4]), dtype="<u8").reshape(n, 2)
+    frame = 2
+    data[int(index[frame, 0]) + int(index[frame, 1]) // 2] ^= 0x5A
+    shard.write_bytes(bytes(data))
+    ep = Dataset.open(store).episode(episode)
+    with pytest.raises(StoreError) as from_read:
+        ep.read("views/1/depth", frame)
+    assert f"chunk ({frame}, 0, 0): checksum mismatch" in str(from_read.value)
+    with pytest.raises(StoreError) as from_frames:
+        ep.read_frames(["views/1/rgb", "views/1/depth"], frame)
+    assert str(from_frames.value) == str(from_read.value) and "\n" not in str(from_frames.value)
+    with pytest.raises(StoreError, match=rf"chunk \({frame}, 0, 0\): checksum mismatch$"):
+        ep.read_frames(["views/1/depth"], range(n))
+    fine = ep.read_frames(["views/1/depth"], [frame + 1, 0])["views/1/depth"]
+    assert np.array_equal(fine[0], ep.read("views/1/depth", frame + 1))
+
+
+def test_damaged_shard_index_falls_back_to_reads_error(small_dataset, tmp_path):
+    store = tmp_path / "store"
+    shutil.copytree(small_dataset, store)
+    ds = Dataset.open(store)
+    episode = ds.episode_ids()[0]
+    shard = _file_holding(store, f"episodes/{episode}/views/0/segmentation/c/0/0/0")
+    data = bytearray(shard.read_bytes())
+    data[-10] ^= 0x5A  # inside the index
+    shard.write_bytes(bytes(data))
+    ep = Dataset.open(store).episode(episode)
+    with pytest.raises(StoreError) as from_read:
+        ep.read("views/0/segmentation", 0)
+    with pytest.raises(StoreError) as from_frames:
+        ep.read_frames(["views/0/segmentation"], 0)
+    assert str(from_frames.value) == str(from_read.value)
