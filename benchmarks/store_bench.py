@@ -106,10 +106,37 @@ class FrameViews(TorchDataset):
         if self._arrays is None:
             self._arrays = self._open()
         v, t = self.index[i]
+        keys = ("rgb", "depth", "segmentation")
         if self.reader == "frames":
-            got = self._ep.read_frames([f"views/{v}/{k}" for k in ("rgb", "depth", "segmentation")], t)
-            return {k: torch.from_numpy(a) for k, a in zip(("rgb", "depth", "segmentation"), got.values(), strict=True)}
-        return {k: torch.from_numpy(self._arrays[(v, k)][t]) for k in ("rgb", "depth", "segmentation")}
+            names = [f"views/{v}/{k}" for k in keys]
+            if torch.utils.data.get_worker_info() is None:
+                got = self._ep.read_frames(names, t)
+                return {k: torch.from_numpy(a) for k, a in zip(keys, got.values(), strict=True)}
+            # In a worker: decode the three images into one buffer born in shared memory, so the sample crosses
+            # to the main process as one segment and no copy (torch would copy each tensor into its own).
+            arrays = [self._arrays[(v, k)] for k in keys]
+            sizes = [int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in arrays]
+            buf = torch.empty(0, dtype=torch.uint8)
+            buf = buf.new(buf._typed_storage()._new_shared(sum(sizes)))
+            flat, out, at = buf.numpy(), {}, 0
+            for name, a, n in zip(names, arrays, sizes, strict=True):
+                out[name] = flat[at:at + n].view(a.dtype).reshape(a.shape[1:])
+                at += n
+            self._ep.read_frames(names, t, out=out)
+            return {"packed": buf, "layout": [(k, str(a.dtype), a.shape[1:]) for k, a in zip(keys, arrays, strict=True)]}
+        return {k: torch.from_numpy(self._arrays[(v, k)][t]) for k in keys}
+
+
+def unpack_sample(sample: dict) -> dict:
+    """The images of a sample from a FrameViews worker, viewed out of its one shared buffer (no copy)."""
+    if "packed" not in sample:
+        return sample
+    flat, out, at = sample["packed"].numpy(), {}, 0
+    for k, dtype, shape in sample["layout"]:
+        n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+        out[k] = torch.from_numpy(flat[at:at + n].view(dtype).reshape(shape))
+        at += n
+    return out
 
 
 def read_rate(ds: FrameViews, workers: int, order: list[int]) -> float:
@@ -134,7 +161,8 @@ def read_rate(ds: FrameViews, workers: int, order: list[int]) -> float:
         next(it)
     t = time.perf_counter()
     n = 0
-    for _ in it:
+    for sample in it:
+        unpack_sample(sample)
         n += 1
     return n / (time.perf_counter() - t)
 

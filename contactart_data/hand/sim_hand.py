@@ -321,6 +321,12 @@ class SimHand:
         }
         self.link_by_joint[0] = self.articulation.find_link_by_name(f"{name}_wrist")
         self._index = {n: i for i, n in enumerate(self.joint_order)}
+        self._root_slots = np.array([self._index[n] for n in self._root_names])
+        self._finger_slots = np.array([self._index[n] for names in self._finger_names for n in names])
+        self._fingers_q: tuple[bytes, np.ndarray] | None = None
+        self._wrist_euler: tuple[bytes, np.ndarray] | None = None
+        self._joint_list = [self.joints[n] for n in self.joint_order]
+        self._sent: np.ndarray | None = None  # the drive targets last set, per joint_order slot
         self.target_qpos = np.zeros(len(self.joint_order))
         self.set_state(np.zeros(48), np.zeros(3))
 
@@ -335,18 +341,23 @@ class SimHand:
             raise HandModelError(
                 f"SimHand target must be pose[48] and trans[3], got {pose.shape} and {trans.shape}"
             )
-        euler = axis_angle_to_euler_xyz_np(pose.reshape(16, 3))
+        # The finger joints are a pure function of pose[3:], which a scripted operator holds for most steps: the
+        # last one is kept (scipy's conversion is per row, so the wrist row alone gives the same floats).
+        key = pose[3:].tobytes()
+        if self._fingers_q is None or self._fingers_q[0] != key:
+            euler = axis_angle_to_euler_xyz_np(pose[3:].reshape(15, 3))
+            clipped = np.clip(euler, self.limits[1:, :, 0], self.limits[1:, :, 1])
+            self._fingers_q = (key, clipped.reshape(-1))
+        key = pose[:3].tobytes()  # and the wrist's, held through a scripted approach
+        if self._wrist_euler is None or self._wrist_euler[0] != key:
+            self._wrist_euler = (key, axis_angle_to_euler_xyz_np(pose[:3].reshape(1, 3))[0])
+        wrist = self._wrist_euler[1]
         q = np.zeros(len(self.joint_order))
         ref = self.qpos() if reference is None else reference
-        for k, n in enumerate(self._root_names[:3]):
-            q[self._index[n]] = trans[k] + self.rest_joints[0, k]
-        for k, n in enumerate(self._root_names[3:]):
-            cur = ref[self._index[n]]
-            q[self._index[n]] = cur + (euler[0, k] - cur + np.pi) % (2 * np.pi) - np.pi
-        clipped = np.clip(euler[1:], self.limits[1:, :, 0], self.limits[1:, :, 1])
-        for j in range(15):
-            for k, n in enumerate(self._finger_names[j]):
-                q[self._index[n]] = clipped[j, k]
+        q[self._root_slots[:3]] = trans + self.rest_joints[0]
+        cur = ref[self._root_slots[3:]]
+        q[self._root_slots[3:]] = cur + (wrist - cur + np.pi) % (2 * np.pi) - np.pi
+        q[self._finger_slots] = self._fingers_q[1]
         return q
 
     def qpos_to_mano(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -378,8 +389,13 @@ class SimHand:
 
     def _apply_target(self, q: np.ndarray) -> None:
         self.target_qpos = q
-        for n, i in self._index.items():
-            self.joints[n].set_drive_target(float(q[i]))
+        # Only the drive targets that changed are set again (fingers hold still for most steps: 45 of 51 calls
+        # saved); the first joint is always set, so PhysX's wake-up on a new target happens as it did.
+        changed = np.ones(len(q), bool) if self._sent is None else q != self._sent
+        changed[0] = True
+        for i in np.flatnonzero(changed):
+            self._joint_list[i].set_drive_target(float(q[i]))
+        self._sent = q.copy()
 
     def step(self, n: int = 1) -> None:
         """Advance the scene n physics steps (the hand's drives pull toward the last target)."""

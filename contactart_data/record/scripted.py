@@ -187,6 +187,8 @@ class ScriptedOperator:
     def __init__(self, meta: dict, params: ScriptedParams, keypoints_fn, rest_wrist: np.ndarray):
         """`keypoints_fn(pose[48], trans[3]) -> [21, 3]` is the hand layer at the episode's shape."""
         self.params = params
+        self._finger_cache: dict[float, np.ndarray] = {}
+        self._wrist_aa: tuple[bytes, np.ndarray] | None = None
         part = next(p for p in meta["parts"] if p["link"] == params.target_link)
         self.joint = part["joint"]
         lo, hi = self.joint["limits"] if self.joint["limits"] else (0.0, 2 * np.pi)
@@ -334,7 +336,19 @@ class ScriptedOperator:
         return world_point - self.rotation @ (local_point - self.rest_wrist) - self.rest_wrist
 
     def finger_pose(self, closure: float) -> np.ndarray:
-        """Finger axis-angle [45] from pre-shape (closure 0) to closed (1)."""
+        """Finger axis-angle [45] from pre-shape (closure 0) to closed (1); read-only."""
+        # A pure function of closure, which stays put through the approach and the opening (~90% of the physics
+        # steps): the last few are kept, saving ~0.3 ms a step of a ~1.5 ms step (benchmarks/record_bench.py).
+        cached = self._finger_cache.get(closure)
+        if cached is None:
+            cached = self._finger_pose(closure)
+            cached.flags.writeable = False
+            if len(self._finger_cache) >= 4:
+                self._finger_cache.pop(next(iter(self._finger_cache)))
+            self._finger_cache[closure] = cached
+        return cached
+
+    def _finger_pose(self, closure: float) -> np.ndarray:
         euler = np.zeros((16, 3))
         # Straight fingers slide under a bar on the way in; closing curls them into the gap behind it.
         pre, full = (0.1, 0.9) if self._edge else (0.0, 1.0)
@@ -404,7 +418,11 @@ class ScriptedOperator:
                 trans = trans - rot @ (self.rotation.T @ self.approach) * 0.12 * s
         self.q_target = q
         pose = np.zeros(48)
-        pose[:3] = matrix_to_axis_angle_np(rot[None])[0]
+        # The wrist's rotation stays put through the approach: its axis-angle is kept while the matrix is the same.
+        key = rot.tobytes()
+        if self._wrist_aa is None or self._wrist_aa[0] != key:
+            self._wrist_aa = (key, matrix_to_axis_angle_np(rot[None])[0])
+        pose[:3] = self._wrist_aa[1]
         pose[3:] = self.finger_pose(closure)
         return pose, trans
 
