@@ -36,7 +36,7 @@ SMOKE = {
     ),
     "record_bench.py": (
         ["--episodes", "1", "--categories", "laptop"],
-        r"^laptop\s+[\d.]+\s+[\d.]+\s+\d+\s+\d+\s+\d+\.\d\d$",
+        r"^laptop\s+[\d.]+\s+[\d.]+\s+\d+\s+\d+\s+\d+\.\d\d\s+\d+\s+\d+\.\d\d$",
     ),
     "render_bench.py": (
         ["--width", "64", "--height", "48", "--frames", "2", "--views", "1", "--episodes", "2",

@@ -40,6 +40,33 @@ def test_distances_match_trimesh(hand):
     assert (ours[~exact] <= ref[~exact] + 1e-9).all() and (ours[~exact] >= 0.03).all()
 
 
+def test_pruned_candidates_give_the_exhaustive_minimum_bit_for_bit(hand):
+    """The exact pass drops faces that cannot hold the minimum (issue 20): every exact distance must be, to the
+    bit, the minimum over all faces of the same point-to-triangle computation."""
+    from contactart_data.contact.distance import _min_over_faces
+
+    verts, faces = hand
+    rng = np.random.default_rng(1)
+    points = verts[rng.integers(len(verts), size=300)] + rng.normal(scale=0.006, size=(300, 3))
+    ours, exact = point_mesh_distance(points, verts, faces, exact_within=0.01)
+    assert exact.sum() > 250
+    everything = np.tile(np.arange(len(faces)), (int(exact.sum()), 1))
+    full = _min_over_faces(points[exact], verts, np.asarray(faces, dtype=np.int64), everything)
+    assert ours[exact].tobytes() == full.tobytes()
+
+
+def test_backproject_pixels_is_backproject_at_those_pixels():
+    from contactart_data.conventions.camera import backproject, backproject_pixels, intrinsics_matrix
+
+    rng = np.random.default_rng(2)
+    depth = rng.uniform(0.3, 2.0, size=(48, 64)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = 0.0
+    K = intrinsics_matrix(71.3, 70.9, 31.7, 24.2)
+    v, u = rng.integers(48, size=500), rng.integers(64, size=500)
+    ours = backproject_pixels(depth, v, u, K)
+    assert ours.dtype == np.float64 and ours.tobytes() == backproject(depth, K)[v, u].tobytes()
+
+
 @pytest.mark.parametrize("offset, expected", [(THRESHOLD - 2e-4, True), (THRESHOLD + 2e-4, False)])
 def test_flat_part_at_known_offset(hand, offset, expected):
     verts, faces = hand

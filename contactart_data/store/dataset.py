@@ -444,7 +444,10 @@ class EpisodeReader:
                 lay = layouts[name]
                 where = SuffixByteRequest(lay.index_bytes) if lay.index_at_end else RangeByteRequest(0, lay.index_bytes)
                 requests.append((f"{base}/{name}/{lay.shard_key(shard)}", where))
-            blobs = sync(store.get_partial_values(proto, requests))
+            try:
+                blobs = sync(store.get_partial_values(proto, requests))
+            except _DECODE_ERRORS:  # e.g. an absent shard: zarr reads each and says what is wrong
+                blobs = [None] * len(requests)
             for key, blob in zip(need, blobs, strict=True):
                 index = None if blob is None else shards.parse_index(layouts[key[0]], blob.as_numpy_array())
                 if index is not None:
@@ -485,7 +488,10 @@ class EpisodeReader:
                         requests.append((key, RangeByteRequest(a, b)))
                         targets.append((name, lay, [(d, 0, b - a)]))
             result[name] = dest if not single or out.get(name) is not None else dest[0]
-        blobs = sync(store.get_partial_values(proto, requests)) if requests else []
+        try:
+            blobs = sync(store.get_partial_values(proto, requests)) if requests else []
+        except _DECODE_ERRORS:
+            blobs = [None] * len(requests)
         for (name, lay, parts), blob in zip(targets, blobs, strict=True):
             if name in slow:
                 continue
@@ -493,7 +499,11 @@ class EpisodeReader:
             if data is None or not all(shards.decode_frame(lay, data[a:b], d) for d, a, b in parts):
                 slow.add(name)
         for name in slow:
-            result[name] = self._read_slow(name, ts, single)  # zarr reads it: its values (fill) or its error
+            values = self._read_slow(name, ts, single)  # zarr reads it: its values (fill) or its error
+            if out.get(name) is not None:
+                out[name].reshape(values.shape)[...] = values
+                values = out[name]
+            result[name] = values
         if not keep:
             self._shard_index.clear()
         return result
