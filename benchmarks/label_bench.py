@@ -119,6 +119,23 @@ def pointclouds(tmp: Path, model, repeats: int, size: tuple[int, int] = (320, 24
         a, b, c = statistics.median(lab), statistics.median(base), statistics.median(block)
         print(f"{'laptop':14s} {kind:>6s} {len(arrays['points']):6d} {a:14.1f} {b:15.1f} {a / b:6.2f} {c:11.1f} "
               f"{a / c:6.2f}")
+    # The stage labels every view and depth kind of an episode with one EpisodeHand (the hand's MANO vertices
+    # and per-frame mesh index built once); here the clean and stereo sets of the view, each on its own and shared.
+    from contactart_data.label.stage import EpisodeHand
+
+    alone, shared = [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        n = sum(len(label_view(ds, eid, "0", kind, points, 0.005, model)[1]["points"]) for kind in ("clean", "stereo"))
+        alone.append(n / (time.perf_counter() - t))
+        t = time.perf_counter()
+        hand = EpisodeHand(ds.episode(eid), model)
+        n = sum(len(label_view(ds, eid, "0", kind, points, 0.005, model, hand)[1]["points"])
+                for kind in ("clean", "stereo"))
+        shared.append(n / (time.perf_counter() - t))
+    a, b = statistics.median(alone), statistics.median(shared)
+    print(f"clean + stereo sets of the view: {a:.1f} fv/s each on its own, {b:.1f} fv/s with one EpisodeHand "
+          f"({b / a:.2f}x)")
 
 
 if __name__ == "__main__":

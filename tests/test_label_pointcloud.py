@@ -108,3 +108,21 @@ def test_ground_truth_boxes_and_determinism(rendered):
         assert np.array_equal(clean[name][...], value), name
     assert (clean["seg"][...] >= 2).any() and (clean["seg"][...] == 1).any()  # object and hand in the cloud
     validate(rendered)
+
+
+def test_one_episode_hand_shared_by_views_changes_nothing(rendered):
+    """label-contacts labels every view and depth kind of an episode through one EpisodeHand (issue 20): the
+    sets must be bit for bit those each view gives on its own, whatever the order they are labelled in."""
+    from contactart_data.label.stage import EpisodeHand
+
+    ds = Dataset.open(rendered)
+    ep = ds.episode(ds.episode_ids()[0])
+    model = load_hand_model()
+    hand = EpisodeHand(ep, model)
+    for kind in ("stereo", "clean", "stereo"):
+        _, shared = label_view(ds, ep.episode_id, "0", kind, POINTS, THRESHOLD, model, hand)
+        _, alone = label_view(ds, ep.episode_id, "0", kind, POINTS, THRESHOLD, model)
+        assert shared.keys() == alone.keys()
+        for name in alone:
+            assert shared[name].dtype == alone[name].dtype and shared[name].tobytes() == alone[name].tobytes(), name
+    assert len(hand._meshes) == int(ep.attrs["n_frames"])  # every frame's index built once, then reused

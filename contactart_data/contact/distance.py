@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -71,22 +73,66 @@ def mesh_edges(faces: np.ndarray) -> np.ndarray:
     return edges
 
 
+class MeshIndex:
+    """What `point_mesh_distance` derives from one posed mesh (box, KD-trees, longest edge, face centroids and
+    radii), each built on first use and kept: the label stage asks about the same hand frame from every view and
+    depth kind of an episode (~2 ms of a 320 x 240 frame-view's ~7 ms, docs/benchmarks.md, "Labels")."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        self.vertices = np.asarray(vertices, dtype=np.float64)
+        self.faces = np.asarray(faces, dtype=np.int64)
+        self.lo, self.hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
+
+    @cached_property
+    def vertex_tree(self) -> cKDTree:
+        # Unbalanced and not compact: builds in 2/3 of the time and finds the same nearest vertex at the same
+        # distance (the tree's shape decides only which vertices a query visits).
+        return cKDTree(self.vertices, balanced_tree=False, compact_nodes=False)
+
+    @cached_property
+    def max_edge(self) -> float:
+        """The longest edge: each edge once (a hand's 3678 instead of 3 x 2452 face sides), squared, one sqrt,
+        which is the same float as the largest norm of every side."""
+        edges = mesh_edges(self.faces)
+        d = self.vertices[edges[:, 0]] - self.vertices[edges[:, 1]]
+        return float(np.sqrt((d * d).sum(-1).max()))
+
+    @cached_property
+    def centroids(self) -> np.ndarray:
+        """Face centroids [F, 3], bit for bit vertices[faces].mean(axis=1)."""
+        v, f = self.vertices, self.faces
+        return (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3
+
+    @cached_property
+    def radius(self) -> np.ndarray:
+        """Each face's largest vertex distance to its centroid [F]: every point of the face lies within it."""
+        v, f, c = self.vertices, self.faces, self.centroids
+        sq = [((v[f[:, i]] - c) ** 2).sum(-1) for i in range(3)]
+        return np.sqrt(np.maximum(np.maximum(sq[0], sq[1]), sq[2]))
+
+    @cached_property
+    def centroid_tree(self) -> cKDTree:
+        return cKDTree(self.centroids, balanced_tree=False, compact_nodes=False)
+
+
 def point_mesh_distance(
     points: np.ndarray,
-    vertices: np.ndarray,
-    faces: np.ndarray,
+    vertices: np.ndarray | None,
+    faces: np.ndarray | None,
     exact_within: float = 0.01,
     k: int = 96,
+    mesh: MeshIndex | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Distance [N] from each point to the triangle mesh, and whether it is exact [N].
+    """Distance [N] from each point to the triangle mesh, and whether it is exact [N]; `mesh` (then vertices and
+    faces may be None) reuses what an earlier call on the same posed mesh built.
 
     Exact (to float64) for every point within `exact_within` of the mesh; for the others it is a lower bound
     that is at least `exact_within` (from the mesh's bounding box or the nearest vertex)."""
     points = np.asarray(points, dtype=np.float64)
-    vertices = np.asarray(vertices, dtype=np.float64)
-    faces = np.asarray(faces, dtype=np.int64)
+    mesh = MeshIndex(vertices, faces) if mesh is None else mesh
+    vertices, faces = mesh.vertices, mesh.faces
     # Most samples of a large object are far from the hand: their distance to its bounding box bounds them.
-    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    lo, hi = mesh.lo, mesh.hi
     box = np.linalg.norm(np.maximum(np.maximum(lo - points, points - hi), 0.0), axis=1)
     dist = np.maximum(box, exact_within)
     exact = np.zeros(len(points), dtype=bool)
@@ -94,32 +140,24 @@ def point_mesh_distance(
     if near.size == 0:
         return dist, exact
     nearest = np.full(len(points), np.inf)
-    # An unbalanced, non-compact tree builds in 2/3 of the time and finds the same nearest vertex at the same
-    # distance (the tree's shape decides only which vertices it visits).
-    nearest[near], _ = cKDTree(vertices, balanced_tree=False, compact_nodes=False).query(points[near])
+    nearest[near], _ = mesh.vertex_tree.query(points[near])
     # Every surface point lies within the longest edge of a vertex, so (nearest vertex - longest edge) is a
-    # lower bound: points where even that exceeds exact_within need no exact distance. Each edge once (a hand's
-    # 3678 edges instead of 3 x 2452 face sides), squared, one sqrt: the same float as the norm of every side.
-    edges = mesh_edges(faces)
-    d = vertices[edges[:, 0]] - vertices[edges[:, 1]]
-    max_edge = float(np.sqrt((d * d).sum(-1).max()))
+    # lower bound: points where even that exceeds exact_within need no exact distance.
+    max_edge = mesh.max_edge
     dist[near] = np.maximum(nearest[near] - max_edge, dist[near])
     idx = near[nearest[near] <= exact_within + max_edge]
     exact[idx] = True
     if idx.size == 0:
         return dist, exact
-    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
-    centroids = (a + b + c) / 3  # bit for bit vertices[faces].mean(axis=1)
     # Every point of triangle i lies within its radius r_i (<= reach) of its centroid, so the closest triangle's
     # centroid is within (true distance + reach) <= (nearest vertex distance + reach). The k nearest centroids
     # cover that radius unless the k-th is nearer; those few points get a radius query. Of the candidates, a
     # face whose centroid is farther than (nearest vertex + r_i) is farther than the nearest vertex, cannot hold
     # the minimum, and is dropped (`_within`): the distances stay bit for bit what a pass over all would give.
-    sq = [((x - centroids) ** 2).sum(-1) for x in (a, b, c)]
-    radius = np.sqrt(np.maximum(np.maximum(sq[0], sq[1]), sq[2]))
+    radius = mesh.radius
     reach = float(radius.max())
     bound = nearest[idx] + reach
-    tree = cKDTree(centroids, balanced_tree=False, compact_nodes=False)
+    tree = mesh.centroid_tree
     k = min(k, len(faces))
     knn_d, knn_i = tree.query(points[idx], k=k)
     knn_d, knn_i = knn_d.reshape(len(idx), k), knn_i.reshape(len(idx), k)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from contactart_data.contact.distance import point_mesh_distance
+from contactart_data.contact.distance import MeshIndex, point_mesh_distance
 from contactart_data.conventions.camera import backproject_pixels
 from contactart_data.conventions.frames import pose_from_pq
 from contactart_data.conventions.nocs import box_corners, part_pose, points_to_nocs
@@ -57,9 +57,11 @@ def label_frame(
     n_points: int,
     threshold: float,
     rng: np.random.Generator,
+    hand_mesh: MeshIndex | None = None,
 ) -> dict[str, np.ndarray]:
     """One labelled point cloud. Points come from `depth` (clean or stereo); every label comes from the clean
-    geometry at the same pixel, so labels stay exact while the points carry the sensor's noise."""
+    geometry at the same pixel, so labels stay exact while the points carry the sensor's noise. `hand_mesh`: the
+    hand's MeshIndex of this frame, kept across views (else built from hand_verts and hand_faces)."""
     h, w = seg.shape
     box = crop_box(seg, rng)
     out = {
@@ -101,7 +103,8 @@ def label_frame(
             part = parts[name]
             nocs[mask] = points_to_nocs(clean_world[mask], np.asarray(part["nocs"]["center"]),
                                         np.float64(part["nocs"]["scale"]), pose=poses[i])
-    dist, _ = point_mesh_distance(clean_world, hand_verts, hand_faces, exact_within=max(0.01, 2 * threshold))
+    dist, _ = point_mesh_distance(clean_world, hand_verts, hand_faces, exact_within=max(0.01, 2 * threshold),
+                                  mesh=hand_mesh)
     on_object = labels >= SEG_FIRST_PART
     out.update(
         points=cam_points.astype(np.float32),

@@ -23,6 +23,7 @@ from contactart_data.contact import (
     surface_sample_seed,
     surface_samples,
 )
+from contactart_data.contact.distance import MeshIndex
 from contactart_data.conventions.labelsets import object_set_name, pointcloud_set_name
 from contactart_data.conventions.seeds import stable_seed
 from contactart_data.errors import ContactArtError
@@ -132,10 +133,30 @@ def label_episode(
     return attrs, arrays
 
 
+class EpisodeHand:
+    """An episode's hand for the point-cloud labeller: MANO vertices of every frame, the rest wrist, and each
+    frame's MeshIndex, built once and shared by every view and depth kind of the episode."""
+
+    def __init__(self, ep, model):
+        from contactart_data.hand import rest_wrist
+
+        sim = ep.read_arrays(["sim/hand_pose", "sim/hand_shape", "sim/hand_trans"])
+        self.verts = hand_vertices(model, sim["sim/hand_pose"], sim["sim/hand_shape"], sim["sim/hand_trans"])
+        self.wrist = rest_wrist(model, sim["sim/hand_shape"])
+        self.faces = np.asarray(model.f)
+        self._meshes: dict[int, MeshIndex] = {}
+
+    def mesh(self, t: int) -> MeshIndex:
+        """The hand mesh of frame t, indexed for point_mesh_distance."""
+        if t not in self._meshes:
+            self._meshes[t] = MeshIndex(self.verts[t], self.faces)
+        return self._meshes[t]
+
+
 def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_points: int, threshold: float,
-               model) -> tuple[dict, dict]:
-    """Labelled point clouds of every frame of one view: (attrs, arrays) of its label set."""
-    from contactart_data.hand import rest_wrist
+               model, hand: EpisodeHand | None = None) -> tuple[dict, dict]:
+    """Labelled point clouds of every frame of one view: (attrs, arrays) of its label set. `hand`: the episode's
+    EpisodeHand, when several views of it are labelled (built here otherwise)."""
     from contactart_data.label.pointcloud import frame_ground_truth, label_frame
 
     ep = ds.episode(episode_id)
@@ -151,13 +172,10 @@ def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_point
     images = [f"views/{view}/segmentation", f"views/{view}/depth"]
     if depth_kind == "stereo":
         images.append(f"views/{view}/stereo_depth")
-    sim = ep.read_arrays([f"sim/{a}" for a in ("link_pose", "qpos", "hand_pose", "hand_shape", "hand_trans",
-                                               "hand_keypoints")])  # one request for all six
+    sim = ep.read_arrays([f"sim/{a}" for a in ("link_pose", "qpos", "hand_pose", "hand_trans", "hand_keypoints")])
     link_pose, qpos = sim["sim/link_pose"], sim["sim/qpos"]
-    pose, shape, trans = sim["sim/hand_pose"], sim["sim/hand_shape"], sim["sim/hand_trans"]
-    keypoints = sim["sim/hand_keypoints"]
-    verts = hand_vertices(model, pose, shape, trans)
-    wrist = rest_wrist(model, shape)
+    pose, trans, keypoints = sim["sim/hand_pose"], sim["sim/hand_trans"], sim["sim/hand_keypoints"]
+    hand = EpisodeHand(ep, model) if hand is None else hand
     seed = stable_seed(episode_id, view, depth_kind, n_points)
     rng = np.random.default_rng(seed)
     frames = []
@@ -174,11 +192,12 @@ def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_point
             depth_b = block[images[2]] if depth_kind == "stereo" else clean_b
         i = t % block_len
         cloud = label_frame(seg=seg_b[i], clean_depth=clean_b[i], depth=depth_b[i], intrinsics=K, extrinsics=E,
-                            link_pose_t=link_pose[t], meta=meta, link_names=links, hand_verts=verts[t],
-                            hand_faces=np.asarray(model.f), n_points=n_points, threshold=threshold, rng=rng)
+                            link_pose_t=link_pose[t], meta=meta, link_names=links, hand_verts=hand.verts[t],
+                            hand_faces=hand.faces, n_points=n_points, threshold=threshold, rng=rng,
+                            hand_mesh=hand.mesh(t))
         gt = frame_ground_truth(extrinsics=E, link_pose_t=link_pose[t], meta=meta, link_names=links,
                                 qpos_t=qpos[t], hand_pose_t=pose[t], hand_trans_t=trans[t],
-                                hand_keypoints_t=keypoints[t], rest_wrist=wrist)
+                                hand_keypoints_t=keypoints[t], rest_wrist=hand.wrist)
         frames.append({**cloud, **gt})
     arrays = {k: np.stack([f[k] for f in frames]) for k in frames[0] if k != "part_valid"}
     arrays["part_valid"] = frames[0]["part_valid"]
@@ -212,8 +231,9 @@ def label_unit(url: str, fork, unit: tuple[str, bool, list[tuple[str, str, str]]
             attrs, arrays = label_episode(ds, eid, options.threshold, options.surface_samples, Path(cache), model)
             batch.add_labels(eid, options.object_set, attrs, arrays)
             agreement, frames = attrs["agreement"], int(arrays["contact"].shape[0])
+        hand = EpisodeHand(ds.episode(eid), model) if clouds else None
         for view, kind, set_name in clouds:
-            attrs, arrays = label_view(ds, eid, view, kind, options.points, options.threshold, model)
+            attrs, arrays = label_view(ds, eid, view, kind, options.points, options.threshold, model, hand)
             batch.add_labels(eid, set_name, attrs, arrays)
             cloud_frames.append(int(arrays["points"].shape[0]))
     return fork, (agreement, frames, cloud_frames)
@@ -292,8 +312,11 @@ def label_contacts(
             summary.labelled += 1
             summary.frames += int(arrays["contact"].shape[0])
             bar.update(job, advance=1)
-        for eid, view, kind, set_name in cloud_todo:
-            attrs, arrays = label_view(ds, eid, view, kind, points, threshold, model)
+        hand, hand_of = None, None
+        for eid, view, kind, set_name in cloud_todo:  # grouped by episode: its views share one EpisodeHand
+            if hand is None or hand_of != eid:
+                hand, hand_of = EpisodeHand(ds.episode(eid), model), eid
+            attrs, arrays = label_view(ds, eid, view, kind, points, threshold, model, hand)
             with ds.write(f"label {set_name} {eid}") as batch:
                 batch.add_labels(eid, set_name, attrs, arrays)
             summary.clouds += 1
