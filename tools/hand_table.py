@@ -14,8 +14,8 @@ mean over the categories all files hold. The paper's Table 4 (HOI4D) is printed 
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
+
+from results_table import named_results  # tools/ is the script's folder, so first on sys.path
 
 PAPER_TAB4 = {"MPVPE": {"Init": 71.6, "Closest": 60.5, "Regression": 52.4, "Affine": 54.1, "Ours": 49.9},
               "MPJPE": {"Init": 64.3, "Closest": 56.1, "Regression": 44.8, "Affine": 45.9, "Ours": 41.9}}
@@ -26,12 +26,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("results", nargs="+", metavar="NAME=RESULTS.json")
     args = ap.parse_args()
-    runs = []
-    for item in args.results:
-        name, _, path = item.partition("=")
-        if not path:
-            ap.error(f"{item!r}: use NAME=RESULTS.json")
-        runs.append((name, json.loads(Path(path).read_text())))
+    runs = named_results(ap, args.results)
     cats = [c for c in runs[0][1]["categories"] if all(c in r["categories"] for _, r in runs)]
     first = runs[0][1]["categories"]
     print("Contact map, per point (%), test split:\n")

@@ -20,17 +20,23 @@ from contactart_data.model.evaluate import PAPER_HOI4D  # noqa: E402
 from contactart_data.model.metrics import TABLE_METRICS  # noqa: E402
 
 
+def named_results(ap: argparse.ArgumentParser, items: list[str]) -> list[tuple[str, dict]]:
+    """(NAME, parsed results.json) of each NAME=RESULTS.json argument; a malformed one is the parser's error."""
+    out = []
+    for item in items:
+        name, _, path = item.partition("=")
+        if not path:
+            ap.error(f"{item!r}: use NAME=RESULTS.json")
+        out.append((name, json.loads(Path(path).read_text())))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("results", nargs="+", metavar="NAME=RESULTS.json")
     ap.add_argument("--paper", action="store_true", help="add the paper's HOI4D columns (Tab 2)")
     args = ap.parse_args()
-    cols = []
-    for item in args.results:
-        name, _, path = item.partition("=")
-        if not path:
-            ap.error(f"{item!r}: use NAME=RESULTS.json")
-        cols.append((name, json.loads(Path(path).read_text())))
+    cols = named_results(ap, args.results)
     cats = []
     for _, r in cols:
         cats += [c for c in r["categories"] if c not in cats]
