@@ -134,14 +134,16 @@ def label_episode(
 
 
 class EpisodeHand:
-    """An episode's hand for the point-cloud labeller: MANO vertices of every frame, the rest wrist, and each
-    frame's MeshIndex, built once and shared by every view and depth kind of the episode."""
+    """An episode's hand for the point-cloud labeller: its MANO pose and translation, the vertices of every frame,
+    the rest wrist, and each frame's MeshIndex, built once and shared by every view and depth kind of the
+    episode."""
 
     def __init__(self, ep, model):
         from contactart_data.hand import rest_wrist
 
         sim = ep.read_arrays(["sim/hand_pose", "sim/hand_shape", "sim/hand_trans"])
-        self.verts = hand_vertices(model, sim["sim/hand_pose"], sim["sim/hand_shape"], sim["sim/hand_trans"])
+        self.pose, self.trans = sim["sim/hand_pose"], sim["sim/hand_trans"]
+        self.verts = hand_vertices(model, self.pose, sim["sim/hand_shape"], self.trans)
         self.wrist = rest_wrist(model, sim["sim/hand_shape"])
         self.faces = np.asarray(model.f)
         self._meshes: dict[int, MeshIndex] = {}
@@ -172,9 +174,8 @@ def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_point
     images = [f"views/{view}/segmentation", f"views/{view}/depth"]
     if depth_kind == "stereo":
         images.append(f"views/{view}/stereo_depth")
-    sim = ep.read_arrays([f"sim/{a}" for a in ("link_pose", "qpos", "hand_pose", "hand_trans", "hand_keypoints")])
-    link_pose, qpos = sim["sim/link_pose"], sim["sim/qpos"]
-    pose, trans, keypoints = sim["sim/hand_pose"], sim["sim/hand_trans"], sim["sim/hand_keypoints"]
+    sim = ep.read_arrays(["sim/link_pose", "sim/qpos", "sim/hand_keypoints"])  # one request for the three
+    link_pose, qpos, keypoints = sim["sim/link_pose"], sim["sim/qpos"], sim["sim/hand_keypoints"]
     hand = EpisodeHand(ep, model) if hand is None else hand
     seed = stable_seed(episode_id, view, depth_kind, n_points)
     rng = np.random.default_rng(seed)
@@ -196,7 +197,7 @@ def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_point
                             hand_faces=hand.faces, n_points=n_points, threshold=threshold, rng=rng,
                             hand_mesh=hand.mesh(t))
         gt = frame_ground_truth(extrinsics=E, link_pose_t=link_pose[t], meta=meta, link_names=links,
-                                qpos_t=qpos[t], hand_pose_t=pose[t], hand_trans_t=trans[t],
+                                qpos_t=qpos[t], hand_pose_t=hand.pose[t], hand_trans_t=hand.trans[t],
                                 hand_keypoints_t=keypoints[t], rest_wrist=hand.wrist)
         frames.append({**cloud, **gt})
     arrays = {k: np.stack([f[k] for f in frames]) for k in frames[0] if k != "part_valid"}

@@ -187,7 +187,7 @@ class ScriptedOperator:
     def __init__(self, meta: dict, params: ScriptedParams, keypoints_fn, rest_wrist: np.ndarray):
         """`keypoints_fn(pose[48], trans[3]) -> [21, 3]` is the hand layer at the episode's shape."""
         self.params = params
-        self._finger_cache: dict[float, np.ndarray] = {}
+        self._finger_cache: tuple[float, np.ndarray] | None = None
         self._wrist_aa: tuple[bytes, np.ndarray] | None = None
         part = next(p for p in meta["parts"] if p["link"] == params.target_link)
         self.joint = part["joint"]
@@ -338,15 +338,12 @@ class ScriptedOperator:
     def finger_pose(self, closure: float) -> np.ndarray:
         """Finger axis-angle [45] from pre-shape (closure 0) to closed (1); read-only."""
         # A pure function of closure, which stays put through the approach and the opening (~90% of the physics
-        # steps): the last few are kept, saving ~0.3 ms a step of a ~1.5 ms step (benchmarks/record_bench.py).
-        cached = self._finger_cache.get(closure)
-        if cached is None:
-            cached = self._finger_pose(closure)
-            cached.flags.writeable = False
-            if len(self._finger_cache) >= 4:
-                self._finger_cache.pop(next(iter(self._finger_cache)))
-            self._finger_cache[closure] = cached
-        return cached
+        # steps): the last one is kept, saving ~0.3 ms a step of a ~1.5 ms step (benchmarks/record_bench.py).
+        if self._finger_cache is None or self._finger_cache[0] != closure:
+            pose = self._finger_pose(closure)
+            pose.flags.writeable = False
+            self._finger_cache = (closure, pose)
+        return self._finger_cache[1]
 
     def _finger_pose(self, closure: float) -> np.ndarray:
         euler = np.zeros((16, 3))

@@ -411,7 +411,7 @@ class EpisodeReader:
                 self._layouts[name] = shards.layout_of(arr)
             layout = self._layouts[name]
             n = arr.shape[0] if arr.shape else 0
-            if layout is None or layout.shape != arr.shape or not all(-n <= t < n for t in ts):
+            if layout is None or not all(-n <= t < n for t in ts):
                 result[name] = self._read_slow(name, ts, single)
             else:
                 fast.append((name, layout))
