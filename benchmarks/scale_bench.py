@@ -50,7 +50,13 @@ def noop_unit(url: str, fork, unit, payload: int):
 
 
 def warm_renderer(seconds_apart: float = 0.0) -> tuple[int, float]:
-    """This process's renderer and its first frame (6-25 s with lavapipe, once per process); (pid, seconds)."""
+    """This process's renderer and its first frame (6-25 s with lavapipe, once per process), and the stages'
+    modules imported, as `_render_label` imports them before its clock starts in the local configurations
+    (the label stage's imports, torch among them, take ~2.7 s; a Ray worker otherwise paid them inside its
+    first task: in one traced 4-episode run its first render task took 9.2-9.8 s, the next 6.3-6.5 s);
+    (pid, seconds)."""
+    import contactart_data.label.stage  # noqa: F401
+    import contactart_data.render.stage  # noqa: F401
     from contactart_data.render.stereo_eval import box_scene, rgb_camera
 
     start = time.perf_counter()
@@ -83,8 +89,9 @@ def _record(url: str, categories: list[str], instances: int, fps: float) -> None
 
 
 class _Cpu:
-    """Busy CPU-seconds of the whole machine (every process: workers, driver, S3 server, Ray's daemons), and of
-    the S3 server's process alone (`server`: its pid)."""
+    """Busy CPU-seconds of the whole machine (every process: workers, driver, S3 server, Ray's daemons), of the
+    S3 server's process alone (`server`: its pid), and per kind of process (`by_kind`: the driver, Ray workers,
+    Ray's daemons, the S3 server, the rest), from each process's own CPU times at the start and the end."""
 
     def __init__(self, server: int | None = None):
         self.server_pid, self.server = server, 0.0
@@ -98,9 +105,32 @@ class _Cpu:
         t = psutil.Process(pid).cpu_times()
         return t.user + t.system
 
+    def _kind(self, proc) -> str:
+        if proc.pid == os.getpid():
+            return "driver"
+        if proc.pid == self.server_pid:
+            return "s3 server"
+        name = " ".join(proc.info["cmdline"] or [proc.info["name"] or ""])
+        if "ray::" in name or "default_worker.py" in name:
+            return "ray workers"
+        if any(k in name for k in ("raylet", "gcs_server", "ray/", "dashboard", "log_monitor", "monitor.py")):
+            return "ray daemons"
+        return "other"
+
+    def _snapshot(self) -> dict[int, tuple[str, float]]:
+        import psutil
+
+        out = {}
+        for proc in psutil.process_iter(["cmdline", "name", "cpu_times"]):
+            t = proc.info["cpu_times"]
+            if t is not None:
+                out[proc.pid] = (self._kind(proc), t.user + t.system)
+        return out
+
     def __enter__(self):
         import psutil
 
+        self._procs = self._snapshot()
         self._t0, self._c0, self._s0 = time.perf_counter(), psutil.cpu_times(), self._proc_cpu(self.server_pid)
         return self
 
@@ -111,6 +141,22 @@ class _Cpu:
         self.busy = sum(getattr(c1, f) - getattr(self._c0, f) for f in ("user", "system", "nice", "irq", "softirq"))
         self.cores = self.busy / (time.perf_counter() - self._t0)
         self.server = self._proc_cpu(self.server_pid) - self._s0
+        self.by_kind: dict[str, float] = {}
+        for pid, (kind, cpu) in self._snapshot().items():
+            before = self._procs.get(pid, (kind, 0.0))[1]  # a process started meanwhile counts from zero
+            self.by_kind[kind] = self.by_kind.get(kind, 0.0) + max(0.0, cpu - before)
+
+    def split(self, frame_views: int) -> str:
+        """CPU-ms a frame-view per kind of process, largest first."""
+        parts = sorted(self.by_kind.items(), key=lambda kv: -kv[1])
+        return ", ".join(f"{k} {v / frame_views * 1000:.0f}" for k, v in parts if v / frame_views >= 0.0005)
+
+
+def _pinned_cmd(args, folder: Path, cpu: int, barrier: Path | None = None) -> list[str]:
+    cmd = ["taskset", "-c", str(cpu), sys.executable, __file__, "--local-only", str(folder),
+           "--episodes", str(args.episodes), "--views", str(args.views), "--width", str(args.width), "--height",
+           str(args.height), "--stereo-width", str(args.stereo_width), "--fps", str(args.fps)]
+    return cmd + (["--barrier", str(barrier)] if barrier else [])
 
 
 def _local_pinned(args, folder: Path) -> dict:
@@ -119,11 +165,40 @@ def _local_pinned(args, folder: Path) -> dict:
     import subprocess
 
     cpu = sorted(os.sched_getaffinity(0))[0]
-    cmd = ["taskset", "-c", str(cpu), sys.executable, __file__, "--local-only", str(folder / "pinned"),
-           "--episodes", str(args.episodes), "--views", str(args.views), "--width", str(args.width), "--height",
-           str(args.height), "--stereo-width", str(args.stereo_width), "--fps", str(args.fps)]
-    res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **ONE_THREAD}, check=True)
+    res = subprocess.run(_pinned_cmd(args, folder / "pinned", cpu), capture_output=True, text=True,
+                         env={**os.environ, **ONE_THREAD}, check=True)
     return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _local_pinned_pair(args, folder: Path) -> list[dict]:
+    """The machine's own ceiling: two independent pinned local stages at once, one per CPU, each on its own
+    copy of the episodes, their timed parts started together (a barrier after each has recorded and warmed its
+    renderer). Two processes that share nothing but the machine can only lose to the hardware (shared caches,
+    memory bandwidth, the hypervisor's scheduling), not to Ray, icechunk or the S3 server."""
+    import json
+    import subprocess
+
+    cpus = sorted(os.sched_getaffinity(0))[:2]
+    barrier = folder / "pair-barrier"
+    barrier.mkdir()
+    procs = [subprocess.Popen(_pinned_cmd(args, folder / f"pair{i}", cpu, barrier), stdout=subprocess.PIPE,
+                              text=True, env={**os.environ, **ONE_THREAD}) for i, cpu in enumerate(cpus)]
+    out = []
+    for proc in procs:
+        stdout, _ = proc.communicate()
+        if proc.returncode:
+            raise RuntimeError(f"pinned pair child exited with {proc.returncode}")
+        out.append(json.loads(stdout.strip().splitlines()[-1]))
+    return out
+
+
+def _wait_barrier(barrier: Path, n: int = 2, timeout: float = 600.0) -> None:
+    (barrier / str(os.getpid())).touch()
+    deadline = time.monotonic() + timeout
+    while len(list(barrier.iterdir())) < n:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"barrier {barrier}: the other process never arrived")
+        time.sleep(0.01)
 
 
 def _render_label(url: str, args, ray_options) -> tuple[float, int]:
@@ -152,7 +227,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--forks", type=int, default=100)
     parser.add_argument("--workers", default="1,2", help="Ray head sizes (CPUs) to measure")
     parser.add_argument("--targets", default="s3", help="s3, folder or s3,folder: where the Ray runs write")
+    parser.add_argument("--pair", action="store_true",
+                        help="also run two pinned local stages at once, one per CPU: the machine's own ceiling")
     parser.add_argument("--local-only", default=None, metavar="FOLDER", help=argparse.SUPPRESS)
+    parser.add_argument("--barrier", default=None, metavar="FOLDER", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.local_only:  # the pinned baseline's child process: print its figures as one JSON line
         import json
@@ -161,6 +239,8 @@ def main(argv: list[str] | None = None) -> None:
         categories = ["laptop", "microwave"]
         _record(args.local_only, categories, max(1, args.episodes // 2), args.fps)
         warm_renderer()
+        if args.barrier:
+            _wait_barrier(Path(args.barrier))
         seconds, frame_views = _render_label(args.local_only, args, None)
         print(json.dumps({"seconds": seconds, "frame_views": frame_views}))
         return
@@ -189,12 +269,19 @@ def main(argv: list[str] | None = None) -> None:
             rows.append(("local stage, 1 process pinned to 1 CPU, folder (the baseline)",
                          f"{base:.2f} frame-views/s ({pinned['frame_views']} in {pinned['seconds']:.1f} s)"))
             per_episode = pinned["seconds"] / (instances * len(categories))
+            if args.pair:
+                pair = _local_pinned_pair(args, tmp)
+                pair_rate = sum(p["frame_views"] for p in pair) / max(p["seconds"] for p in pair)
+                rows.append(("2 pinned local stages at once, 1 CPU each, folders (the machine's ceiling)",
+                             f"{pair_rate:.2f} frame-views/s together; efficiency {pair_rate / (2 * base):.2f} "
+                             "(" + ", ".join(f"{p['seconds']:.1f}" for p in pair) + " s)"))
             with _Cpu() as cpu:
                 seconds, frame_views = _render_label(local, args, None)
             rate = frame_views / seconds
             rows.append(("local stage, 1 process, unpinned, folder",
                          f"{rate:.2f} frame-views/s (x{rate / base:.2f}; {cpu.cores:.2f} cores busy, "
-                         f"{cpu.busy / frame_views * 1000:.0f} CPU-ms a frame-view)"))
+                         f"{cpu.busy / frame_views * 1000:.0f} CPU-ms a frame-view; by process: "
+                         f"{cpu.split(frame_views)})"))
             for n, target in ((int(w), t) for w in args.workers.split(",") for t in args.targets.split(",")):
                 url = f"s3://{BUCKET}/bench-ray{n}" if target == "s3" else str(tmp / f"bench-ray{n}")
                 _record(url, categories, instances, args.fps)
@@ -213,7 +300,8 @@ def main(argv: list[str] | None = None) -> None:
                     rows.append((f"ray, {n} worker(s), {target}", f"{rate:.2f} frame-views/s ({frame_views} in {seconds:.1f} s); "
                                  f"efficiency {rate / (n * base):.2f}; {cpu.cores:.2f} cores busy, "
                                  f"{cpu.busy / frame_views * 1000:.0f} CPU-ms a frame-view, of which the S3 server "
-                                 f"{cpu.server / frame_views * 1000:.0f} ({warmed})"))
+                                 f"{cpu.server / frame_views * 1000:.0f} ({warmed}); by process: "
+                                 f"{cpu.split(frame_views)}"))
                     if n == max(int(w) for w in args.workers.split(",")) and target == "s3" and args.noop_tasks:
                         from contactart_data.store import Dataset
 

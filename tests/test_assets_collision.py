@@ -74,6 +74,26 @@ def open_box(tmp_path_factory) -> Path:
     return open_box_object(tmp_path_factory.mktemp("openbox") / "9001")
 
 
+@pytest.fixture(scope="module")
+def open_box_imported(open_box, tmp_path_factory) -> tuple[Path, list[str]]:
+    """The open box imported once with CoACD (one run: ~140 s on this VM; the session's shared cache does not
+    hold it yet, and keeps it after), and the `what` of every decomposition that import ran. The hollow-collision
+    test collides it, and its `collision="original"` import, which decomposes too (the volume reference), finds
+    the pieces in the shared cache; the determinism test compares a second decomposition, without any cache,
+    with it. Two CoACD runs of the box in all; each test decomposing on its own took four (~9 min)."""
+    calls: list[str] = []
+    real = partnet_mod.decompose
+
+    def counting(*args, **kw):
+        calls.append(kw.get("what"))
+        return real(*args, **kw)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(partnet_mod, "decompose", counting)
+        folder = import_partnet(open_box, tmp_path_factory.mktemp("openbox-coacd") / "a", collision="coacd")
+    return folder, calls
+
+
 def _probe_rest_height(asset: Path) -> float:
     """Drop a 2 cm sphere from 5 cm above the rim into the middle of the box; where it comes to rest (z, m)."""
     import sapien
@@ -94,9 +114,8 @@ def _probe_rest_height(asset: Path) -> float:
     return float(probe.get_pose().p[2])
 
 
-def test_open_box_collides_hollow_after_decomposition(open_box, tmp_path, monkeypatch):
-    monkeypatch.delenv(partnet_mod.SHARED_CACHE_ENV, raising=False)
-    coacd = import_partnet(open_box, tmp_path / "coacd", collision="coacd")
+def test_open_box_collides_hollow_after_decomposition(open_box, open_box_imported, tmp_path):
+    coacd, _ = open_box_imported
     original = import_partnet(open_box, tmp_path / "original", collision="original")
     floor = WALL * 0.5 / 1.0  # the floor's top in metres (scale 0.5 m per PartNet unit)
     rim = load_asset_meta(coacd)["bbox"]["max"][2]
@@ -112,8 +131,10 @@ def test_open_box_collides_hollow_after_decomposition(open_box, tmp_path, monkey
     assert body_o["pieces"] == 1 and body_o["max"] >= 0.1 and body_o["volume_ratio"] >= 3.0, body_o
 
 
-def test_decomposition_is_cached_and_deterministic(open_box, tmp_path, monkeypatch):
+def test_decomposition_is_cached_and_deterministic(open_box, open_box_imported, tmp_path, monkeypatch):
     monkeypatch.delenv(partnet_mod.SHARED_CACHE_ENV, raising=False)
+    first, first_calls = open_box_imported
+    assert len(first_calls) == 1, first_calls  # the body; the door plate is convex, collided as it is
     calls = []
     real = partnet_mod.decompose
 
@@ -122,14 +143,13 @@ def test_decomposition_is_cached_and_deterministic(open_box, tmp_path, monkeypat
         return real(*args, **kw)
 
     monkeypatch.setattr(partnet_mod, "decompose", counting)
-    first = import_partnet(open_box, tmp_path / "a")
-    assert len(calls) == 1  # the body; the door plate is convex, collided as it is
     pieces = {p.relative_to(first): p.read_bytes() for p in sorted((first / "collision").rglob("*.obj"))}
-    again = import_partnet(open_box, tmp_path / "a")  # the same folder: its cache
-    assert len(calls) == 1, "a second import ran CoACD again"
+    assert pieces
+    again = import_partnet(open_box, first.parent)  # the same folder: its cache
+    assert calls == [], "a second import ran CoACD again"
     assert {p.relative_to(again): p.read_bytes() for p in sorted((again / "collision").rglob("*.obj"))} == pieces
     fresh = import_partnet(open_box, tmp_path / "b")  # no cache: CoACD again, the same pieces (seeded)
-    assert len(calls) == 2
+    assert len(calls) == 1
     assert {p.relative_to(fresh): p.read_bytes() for p in sorted((fresh / "collision").rglob("*.obj"))} == pieces
     urdf = (fresh / "object.urdf").read_text()
     assert "textured_objs/body.obj" not in urdf.split("<collision>")[1] and "collision/" in urdf

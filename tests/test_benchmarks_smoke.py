@@ -43,11 +43,12 @@ SMOKE = {
          "--stereo-width", "128", "--stereo-repeats", "1", "--repeats", "1"],
         r"^  ratio full / bare\s+\d+\.\d\d \(runs: ",
     ),
-    # A SeaweedFS server and a Ray head of 1 CPU on loopback, 2 episodes at 64x48: about 70 s.
+    # A SeaweedFS server and a Ray head of 1 CPU on loopback, 2 episodes at 64x48, and the pinned pair: ~95 s.
     "scale_bench.py": (
         ["--episodes", "2", "--views", "1", "--width", "64", "--height", "48", "--stereo-width", "128",
-         "--noop-tasks", "4", "--forks", "4", "--workers", "1"],
-        r"^  ray, 1 worker\(s\), s3\s+[\d.]+ frame-views/s .*efficiency \d+\.\d\d;",
+         "--noop-tasks", "4", "--forks", "4", "--workers", "1", "--pair"],
+        r"^  2 pinned local stages at once.*efficiency \d+\.\d\d \((?s:.*)"
+        r"^  ray, 1 worker\(s\), s3\s+[\d.]+ frame-views/s .*efficiency \d+\.\d\d;.*by process: .*ray workers \d+",
     ),
     # Its smallest settings (W x H is fixed at 640x480): about 20 s, the slowest of these.
     "store_bench.py": (

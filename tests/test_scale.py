@@ -186,16 +186,22 @@ def test_killed_worker_is_retried(cluster, small_dataset):
     assert len(renders) == 2, renders  # one commit per episode, none twice
 
 
-def test_killed_driver_resumes(cluster, small_dataset, tmp_path):
-    """SIGKILL of `contactart run --ray` after its first render commit, then the same command again: the store
-    ends equal to the local run, nothing lost or duplicated."""
+@pytest.mark.parametrize("how", ["sigkill", "ctrl-c"])
+def test_killed_driver_resumes(cluster, small_dataset, tmp_path, how):
+    """SIGKILL of `contactart run --ray` after its first render commit, or Ctrl-C there (SIGINT to the driver's
+    process group, as a terminal sends it: exit 130 and the resume hint), then the same command again: the
+    store ends equal to the local run, nothing lost or duplicated."""
+    import signal
+
     from contactart_data.store import Dataset
+    from contactart_data.store.validate import validate
 
     s3, head = cluster
-    url = f"s3://{BUCKET}/killdriver"
+    url = f"s3://{BUCKET}/killdriver-{how}"
     cmd = CLI + ["run", str(_recipe_file(tmp_path)), "--out", url, "--ray", head.address]
     env = _env(cluster)
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
     deadline, rendered = time.monotonic() + 300, []
     while time.monotonic() < deadline and proc.poll() is None:
         try:
@@ -203,13 +209,19 @@ def test_killed_driver_resumes(cluster, small_dataset, tmp_path):
         except Exception:  # the dataset is not created yet
             rendered = []
         if rendered:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL if how == "sigkill" else signal.SIGINT)
             break
         time.sleep(0.5)
-    out, _ = proc.communicate(timeout=60)
-    assert rendered and proc.returncode == -9, f"the driver was not killed after a render commit:\n{out}"
+    out, _ = proc.communicate(timeout=120)
+    if how == "sigkill":
+        assert rendered and proc.returncode == -9, f"the driver was not killed after a render commit:\n{out}"
+    else:
+        assert rendered and proc.returncode == 130, f"Ctrl-C after a render commit: exit {proc.returncode}\n{out}"
+        assert "interrupted; finished work is committed, re-run the same command to resume" in out, out
+        assert "Traceback" not in out, out
     before = Dataset.open(url)
-    assert "v1" not in before.tags()  # it died before the end
+    assert "v1" not in before.tags()  # it stopped before the end
+    validate(url)  # what it committed is a valid dataset (raises naming the first problem otherwise)
     again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert "identical" in assert_stores_identical(small_dataset, url, at="v1")
