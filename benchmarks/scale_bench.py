@@ -1,7 +1,8 @@
 """Scale-out benchmark: render + label frame-views/s on 1 and 2 Ray workers into S3, against the local stage.
 
-    .venv/bin/python benchmarks/scale_bench.py [--episodes 4 --views 2 --width 320 --height 240]
-        [--stereo-width 424] [--fps 5] [--noop-tasks 40] [--forks 100]
+    .venv/bin/python benchmarks/scale_bench.py [--episodes 8 --views 2 --width 320 --height 240]
+        [--stereo-width 424] [--fps 5] [--noop-tasks 40] [--forks 100] [--workers 1,2] [--targets s3,folder]
+        [--pair]
 
 In one run, on one machine, it starts a SeaweedFS S3 server and Ray heads on loopback (tests/scale_fixtures.py),
 records the same episodes into each target (not timed), and times `render` then `label-contacts` (library calls,
@@ -17,6 +18,10 @@ one worker is one core: otherwise the single-process baseline already spreads it
 and "2 workers" measures lavapipe's threading instead of the scale-out. The parallel efficiency is
 rate(ray-n) / (n x rate(local, pinned)). The busy CPU of the whole machine (every process, the S3 server's and
 Ray's daemons included) is reported per frame-view beside each figure.
+
+With `--pair`, two pinned local stages also run at once, one per CPU, each on its own copy of the episodes: the
+machine's own ceiling for two one-core processes that share nothing (docs/scale.md: 0.92-0.93 here). Each row
+splits the busy CPU by process (driver, Ray workers, Ray's daemons, S3 server, other).
 
 The per-task overhead is measured separately: `--noop-tasks` tasks that only return their fork, through the same
 pipeline (scheduling + fork + merge + commit), and `--forks` forks merged and committed at once (the merge and
@@ -179,16 +184,24 @@ def _local_pinned_pair(args, folder: Path) -> list[dict]:
     import subprocess
 
     cpus = sorted(os.sched_getaffinity(0))[:2]
+    if len(cpus) < 2:
+        raise SystemExit("--pair needs 2 CPUs; this process may use 1")
     barrier = folder / "pair-barrier"
     barrier.mkdir()
     procs = [subprocess.Popen(_pinned_cmd(args, folder / f"pair{i}", cpu, barrier), stdout=subprocess.PIPE,
                               text=True, env={**os.environ, **ONE_THREAD}) for i, cpu in enumerate(cpus)]
     out = []
-    for proc in procs:
-        stdout, _ = proc.communicate()
-        if proc.returncode:
-            raise RuntimeError(f"pinned pair child exited with {proc.returncode}")
-        out.append(json.loads(stdout.strip().splitlines()[-1]))
+    try:
+        for proc in procs:
+            stdout, _ = proc.communicate()
+            if proc.returncode:
+                raise RuntimeError(f"pinned pair child exited with {proc.returncode}")
+            out.append(json.loads(stdout.strip().splitlines()[-1]))
+    finally:
+        for proc in procs:  # the other child would wait at the barrier for one that failed
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
     return out
 
 
