@@ -101,15 +101,6 @@ class _Cpu:
     def __init__(self, server: int | None = None):
         self.server_pid, self.server = server, 0.0
 
-    @staticmethod
-    def _proc_cpu(pid: int | None) -> float:
-        import psutil
-
-        if pid is None:
-            return 0.0
-        t = psutil.Process(pid).cpu_times()
-        return t.user + t.system
-
     def _kind(self, proc) -> str:
         if proc.pid == os.getpid():
             return "driver"
@@ -136,7 +127,7 @@ class _Cpu:
         import psutil
 
         self._procs = self._snapshot()
-        self._t0, self._c0, self._s0 = time.perf_counter(), psutil.cpu_times(), self._proc_cpu(self.server_pid)
+        self._t0, self._c0 = time.perf_counter(), psutil.cpu_times()
         return self
 
     def __exit__(self, *exc):
@@ -145,11 +136,11 @@ class _Cpu:
         c1 = psutil.cpu_times()
         self.busy = sum(getattr(c1, f) - getattr(self._c0, f) for f in ("user", "system", "nice", "irq", "softirq"))
         self.cores = self.busy / (time.perf_counter() - self._t0)
-        self.server = self._proc_cpu(self.server_pid) - self._s0
         self.by_kind: dict[str, float] = {}
         for pid, (kind, cpu) in self._snapshot().items():
             before = self._procs.get(pid, (kind, 0.0))[1]  # a process started meanwhile counts from zero
             self.by_kind[kind] = self.by_kind.get(kind, 0.0) + max(0.0, cpu - before)
+        self.server = self.by_kind.get("s3 server", 0.0)
 
     def split(self, frame_views: int) -> str:
         """CPU-ms a frame-view per kind of process, largest first."""

@@ -81,6 +81,14 @@ def open_box_imported(open_box, tmp_path_factory) -> tuple[Path, list[str]]:
     test collides it, and its `collision="original"` import, which decomposes too (the volume reference), finds
     the pieces in the shared cache; the determinism test compares a second decomposition, without any cache,
     with it. Two CoACD runs of the box in all; each test decomposing on its own took four (~9 min)."""
+    with pytest.MonkeyPatch.context() as mp:
+        calls = _count_decompositions(mp)
+        folder = import_partnet(open_box, tmp_path_factory.mktemp("openbox-coacd") / "a", collision="coacd")
+    return folder, calls
+
+
+def _count_decompositions(mp: pytest.MonkeyPatch) -> list[str]:
+    """Wrap the importer's `decompose` so that each CoACD run appends its `what` to the returned list."""
     calls: list[str] = []
     real = partnet_mod.decompose
 
@@ -88,10 +96,8 @@ def open_box_imported(open_box, tmp_path_factory) -> tuple[Path, list[str]]:
         calls.append(kw.get("what"))
         return real(*args, **kw)
 
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(partnet_mod, "decompose", counting)
-        folder = import_partnet(open_box, tmp_path_factory.mktemp("openbox-coacd") / "a", collision="coacd")
-    return folder, calls
+    mp.setattr(partnet_mod, "decompose", counting)
+    return calls
 
 
 def _probe_rest_height(asset: Path) -> float:
@@ -135,14 +141,7 @@ def test_decomposition_is_cached_and_deterministic(open_box, open_box_imported, 
     monkeypatch.delenv(partnet_mod.SHARED_CACHE_ENV, raising=False)
     first, first_calls = open_box_imported
     assert len(first_calls) == 1, first_calls  # the body; the door plate is convex, collided as it is
-    calls = []
-    real = partnet_mod.decompose
-
-    def counting(*args, **kw):
-        calls.append(kw.get("what"))
-        return real(*args, **kw)
-
-    monkeypatch.setattr(partnet_mod, "decompose", counting)
+    calls = _count_decompositions(monkeypatch)
     pieces = {p.relative_to(first): p.read_bytes() for p in sorted((first / "collision").rglob("*.obj"))}
     assert pieces
     again = import_partnet(open_box, first.parent)  # the same folder: its cache
