@@ -186,25 +186,40 @@ def test_killed_worker_is_retried(cluster, small_dataset):
     assert len(renders) == 2, renders  # one commit per episode, none twice
 
 
-def test_killed_driver_resumes(cluster, small_dataset, tmp_path):
-    """SIGKILL of `contactart run --ray` (its process group) after its first render commit, then the same command
-    again: what it had committed is valid, and the store ends equal to the local run, nothing lost or duplicated.
+def _popen_as_from_a_terminal(cmd: list[str], **kwargs) -> subprocess.Popen:
+    """Start `cmd` with SIGINT at its default, as a shell with job control (a terminal) starts a command.
 
-    Ctrl-C (SIGINT) is not tested here: it exited 130 with the resume hint in 7 of 7 tries on an idle machine
-    (two runs of such a test, five by hand at 12-28 s after the start), but in one fresh-clone CI run
-    the driver went on and finished the run (exit 0): the interrupt was lost somewhere between Ray's `ray.get`
-    and our handler. docs/scale.md, "Failures"."""
+    A background job of a shell without job control inherits SIGINT ignored (bash does that; a CI run here
+    started with `nohup .ci/run &` was such a job), an ignored signal stays ignored across exec, and Python then installs no KeyboardInterrupt
+    handler: Ctrl-C would never reach the driver. That is what failed the first version of this test in CI.
+    Python-level handlers are reset to the default at exec, so a handler set here for the moment of the fork
+    gives the child SIG_DFL (no preexec_fn: the test process has threads)."""
+    import signal
+
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return subprocess.Popen(cmd, **kwargs)
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
+@pytest.mark.parametrize("how", ["sigkill", "ctrl-c"])
+def test_killed_driver_resumes(cluster, small_dataset, tmp_path, how):
+    """SIGKILL of `contactart run --ray` (its process group) after its first render commit, or Ctrl-C there
+    (SIGINT to the process group, as a terminal sends it: exit 130 and the resume hint), then the same command
+    again: what it had committed is valid, and the store ends equal to the local run, nothing lost or
+    duplicated."""
     import signal
 
     from contactart_data.store import Dataset
     from contactart_data.store.validate import validate
 
     s3, head = cluster
-    url = f"s3://{BUCKET}/killdriver"
+    url = f"s3://{BUCKET}/killdriver-{how}"
     cmd = CLI + ["run", str(_recipe_file(tmp_path)), "--out", url, "--ray", head.address]
     env = _env(cluster)
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+    proc = _popen_as_from_a_terminal(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     start_new_session=True)
     deadline, rendered = time.monotonic() + 300, []
     while time.monotonic() < deadline and proc.poll() is None:
         try:
@@ -212,13 +227,18 @@ def test_killed_driver_resumes(cluster, small_dataset, tmp_path):
         except Exception:  # the dataset is not created yet
             rendered = []
         if rendered:
-            os.killpg(proc.pid, signal.SIGKILL)
+            os.killpg(proc.pid, signal.SIGKILL if how == "sigkill" else signal.SIGINT)
             break
         time.sleep(0.5)
     out, _ = proc.communicate(timeout=120)
-    assert rendered and proc.returncode == -9, f"the driver was not killed after a render commit:\n{out}"
+    if how == "sigkill":
+        assert rendered and proc.returncode == -9, f"the driver was not killed after a render commit:\n{out}"
+    else:
+        assert rendered and proc.returncode == 130, f"Ctrl-C after a render commit: exit {proc.returncode}\n{out}"
+        assert "interrupted; finished work is committed, re-run the same command to resume" in out, out
+        assert "Traceback" not in out, out
     before = Dataset.open(url)
-    assert "v1" not in before.tags()  # it died before the end
+    assert "v1" not in before.tags()  # it stopped before the end
     validate(url)  # what it committed is a valid dataset (raises naming the first problem otherwise)
     again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
