@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from processes import popen_as_from_a_terminal
 
 from contactart_data.errors import ContactArtError
 from contactart_data.recipe import load_recipe
@@ -63,12 +64,10 @@ def test_run_resumes_after_sigint(tmp_path):
     recipe = tmp_path / "tiny.yaml"
     recipe.write_text(yaml.safe_dump(TINY))
     out = tmp_path / "ds"
-    # SIGINT as a terminal delivers it: a suite started in the background by a non-interactive shell (`cmd &`)
-    # hands its children SIGINT ignored, and Python then installs no KeyboardInterrupt handler (the run
-    # finished with return code 0 in two such runs of the suite here).
-    proc = subprocess.Popen([EXE, "run", str(recipe), "--out", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # SIGINT as a terminal delivers it (tests/processes.py: without it the run finished with return code 0 in
+    # two runs of the suite started in the background by a non-interactive shell).
+    proc = popen_as_from_a_terminal([EXE, "run", str(recipe), "--out", str(out)], stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
     while len(_episodes(out)) < 3 and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)

@@ -186,23 +186,6 @@ def test_killed_worker_is_retried(cluster, small_dataset):
     assert len(renders) == 2, renders  # one commit per episode, none twice
 
 
-def _popen_as_from_a_terminal(cmd: list[str], **kwargs) -> subprocess.Popen:
-    """Start `cmd` with SIGINT at its default, as a shell with job control (a terminal) starts a command.
-
-    A background job of a shell without job control inherits SIGINT ignored (bash does that; a CI run here
-    started with `nohup .ci/run &` was such a job), an ignored signal stays ignored across exec, and Python then installs no KeyboardInterrupt
-    handler: Ctrl-C would never reach the driver. That is what failed the first version of this test in CI.
-    Python-level handlers are reset to the default at exec, so a handler set here for the moment of the fork
-    gives the child SIG_DFL (no preexec_fn: the test process has threads)."""
-    import signal
-
-    before = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        return subprocess.Popen(cmd, **kwargs)
-    finally:
-        signal.signal(signal.SIGINT, before)
-
-
 @pytest.mark.parametrize("how", ["sigkill", "ctrl-c"])
 def test_killed_driver_resumes(cluster, small_dataset, tmp_path, how):
     """SIGKILL of `contactart run --ray` (its process group) after its first render commit, or Ctrl-C there
@@ -211,6 +194,8 @@ def test_killed_driver_resumes(cluster, small_dataset, tmp_path, how):
     duplicated."""
     import signal
 
+    from processes import popen_as_from_a_terminal
+
     from contactart_data.store import Dataset
     from contactart_data.store.validate import validate
 
@@ -218,8 +203,8 @@ def test_killed_driver_resumes(cluster, small_dataset, tmp_path, how):
     url = f"s3://{BUCKET}/killdriver-{how}"
     cmd = CLI + ["run", str(_recipe_file(tmp_path)), "--out", url, "--ray", head.address]
     env = _env(cluster)
-    proc = _popen_as_from_a_terminal(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     start_new_session=True)
+    proc = popen_as_from_a_terminal(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                    start_new_session=True)
     deadline, rendered = time.monotonic() + 300, []
     while time.monotonic() < deadline and proc.poll() is None:
         try:
