@@ -147,6 +147,33 @@ def _task_processes(name: str) -> list:
     return found
 
 
+def _affinity_unit(url: str, fork, unit: int, seconds: float):
+    """A task that reports the CPUs its process may run on, and when it ran."""
+    start = time.time()
+    time.sleep(seconds)
+    return fork, (os.getpid(), sorted(os.sched_getaffinity(0)), start, time.time())
+
+
+def test_tasks_run_pinned_to_cpus_of_their_own(cluster, tmp_path):
+    """Each task's process is pinned to one CPU while it runs, and tasks that run at once hold different
+    CPUs (scale/cpu_slots.py: unpinned render processes lost up to 28% of their throughput here)."""
+    import ray.cloudpickle
+
+    from contactart_data.scale import RayOptions, run_units
+    from contactart_data.store import Dataset
+
+    _, head = cluster
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this module
+    ds = Dataset.create(str(tmp_path / "ds"), categories=["laptop"])
+    runs = [r for _, r in run_units(ds, range(6), _affinity_unit, (1.0,), RayOptions(address=head.address),
+                                    lambda _unit, _result: None)]
+    assert all(len(cpus) == 1 for _, cpus, _, _ in runs), runs
+    overlapping = [(a, b) for i, a in enumerate(runs) for b in runs[i + 1:] if a[2] < b[3] and b[2] < a[3]]
+    assert overlapping, f"no two tasks ran at once on a 2-CPU head: {runs}"
+    for a, b in overlapping:
+        assert a[1] != b[1], (a, b)
+
+
 def test_killed_worker_is_retried(cluster, small_dataset):
     """SIGKILL of the Ray worker process that renders an episode, mid-render: Ray runs the task again, and the
     dataset ends complete and valid, each episode once with exactly its views, equal to the local render."""

@@ -53,6 +53,9 @@ class RayOptions:
     gpus_per_task: float = 0.0  # the CPU renderer and stereo use none; a CUDA SAPIEN backend could ask for one
     max_retries: int = 3  # Ray re-runs a task whose worker died this many times
     in_flight: int = 0  # tasks submitted ahead of the oldest uncommitted one; 0: 2 x the cluster's CPUs
+    # Each task pins its process to cpus_per_task CPUs of its own while it runs (scale/cpu_slots.py): two
+    # unpinned render processes on 2 cores reached 0.72-0.89 of the pinned ones' throughput on this project's VM.
+    pin_cpus: bool = True
 
     def check(self) -> RayOptions:
         """Raise ScaleError naming the first bad option; return self."""
@@ -94,19 +97,30 @@ def connect(options: RayOptions):
     return ray
 
 
+def _pinned(fn: Callable, cpus_per_task: float, *args):
+    """Run `fn(*args)` with this process pinned to a CPU slot of its own (None: unpinned)."""
+    from contactart_data.scale.cpu_slots import cpu_slot
+
+    with cpu_slot(cpus_per_task):
+        return fn(*args)
+
+
 _REMOTES: dict[Callable, Any] = {}
 
 
-def _remote(ray, fn: Callable, options: RayOptions):
-    if fn not in _REMOTES:
-        _REMOTES[fn] = ray.remote(fn)
-    return _REMOTES[fn].options(
+def _submit(ray, fn: Callable, options: RayOptions, *args):
+    """Submit `fn(*args)` as a Ray task (named after fn) with the options' resources; returns its ObjectRef."""
+    target, call = (_pinned, (fn, options.cpus_per_task, *args)) if options.pin_cpus else (fn, args)
+    if target not in _REMOTES:
+        _REMOTES[target] = ray.remote(target)
+    return _REMOTES[target].options(
+        name=getattr(fn, "__name__", "task"),
         num_cpus=options.cpus_per_task,
         memory=int(options.memory_per_task_mb * 2**20) or None,
         num_gpus=options.gpus_per_task or None,
         max_retries=options.max_retries,
         retry_exceptions=False,  # a ContactArtError is the user's to fix, not a flaky worker
-    )
+    ).remote(*call)
 
 
 @dataclass
@@ -133,7 +147,6 @@ def run_units(
     batch, where `before_commit(batch, unit, result)` may add more. A message of None commits nothing (a rejected
     episode). Yields (unit, result) after each commit."""
     ray = connect(options.check())
-    remote = _remote(ray, task, options)
     window = options.in_flight or max(2, 2 * int(ray.cluster_resources().get("CPU", 1)))
     timing = timing if timing is not None else TaskTiming()
     url = str(ds.path)
@@ -169,6 +182,6 @@ def run_units(
         session = ds.writable_session()
         fork = session.fork()
         timing.fork += time.perf_counter() - start
-        pending.append((unit, session, remote.remote(url, fork, unit, *args)))
+        pending.append((unit, session, _submit(ray, task, options, url, fork, unit, *args)))
     while pending:
         yield finish_oldest()
