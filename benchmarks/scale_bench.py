@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/scale_bench.py [--episodes 8 --views 2 --width 320 --height 240]
         [--stereo-width 424] [--fps 5] [--noop-tasks 40] [--forks 100] [--workers 1,2] [--targets s3,folder]
-        [--pair]
+        [--pair] [--rounds 1]
 
 In one run, on one machine, it starts a SeaweedFS S3 server and Ray heads on loopback (tests/scale_fixtures.py),
 records the same episodes into each target (not timed), and times `render` then `label-contacts` (library calls,
@@ -22,6 +22,11 @@ Ray's daemons included) is reported per frame-view beside each figure.
 With `--pair`, two pinned local stages also run at once, one per CPU, each on its own copy of the episodes: the
 machine's own ceiling for two one-core processes that share nothing (docs/scale.md: 0.92-0.97 here). Each row
 splits the busy CPU by process (driver, Ray workers, Ray's daemons, S3 server, other).
+
+With `--rounds N`, the baseline and every configuration are measured N times, alternated, each configuration
+against its own round's baseline, and the median efficiency over rounds is reported: the machine's speed drifts
+over minutes (the same work cost 153-217 CPU-ms a frame-view in runs an hour apart), so a baseline measured once
+and a configuration measured minutes later compare two machines.
 
 The per-task overhead is measured separately: `--noop-tasks` tasks that only return their fork, through the same
 pipeline (scheduling + fork + merge + commit), and `--forks` forks merged and committed at once (the merge and
@@ -218,6 +223,81 @@ def _render_label(url: str, args, ray_options) -> tuple[float, int]:
     return time.perf_counter() - start, summary.frames_rendered
 
 
+def _round(args, tmp: Path, s3, token: str, categories: list[str], instances: int, rows: list[tuple[str, str]],
+           tag: str, efficiencies: dict[str, list[float]], noop: bool) -> float:
+    """One round: the pinned baseline, then every configuration, each efficiency against this round's baseline
+    (the machine's speed drifts over minutes: run 9 on 2026-12-22 saw 153-217 CPU-ms a frame-view for the same
+    work). Appends rows and efficiencies; returns the baseline's seconds an episode."""
+    from scale_fixtures import BUCKET, ray_head
+
+    # local baseline
+    tmp.mkdir(parents=True)
+    local = str(tmp / "local")
+    _record(local, categories, instances, args.fps)
+    if not tag or tag.startswith("round 1:"):
+        _, first = warm_renderer()  # every configuration is timed with its renderers started
+        rows.append(("renderer start-up + first frame, once per process", f"{first:.1f} s (not timed below)"))
+    pinned = _local_pinned(args, tmp)
+    base = pinned["frame_views"] / pinned["seconds"]
+    rows.append((tag + "local stage, 1 process pinned to 1 CPU, folder (the baseline)",
+                 f"{base:.2f} frame-views/s ({pinned['frame_views']} in {pinned['seconds']:.1f} s)"))
+    per_episode = pinned["seconds"] / (instances * len(categories))
+    if args.pair:
+        pair = _local_pinned_pair(args, tmp)
+        pair_rate = sum(p["frame_views"] for p in pair) / max(p["seconds"] for p in pair)
+        efficiencies.setdefault("2 pinned local stages", []).append(pair_rate / (2 * base))
+        rows.append((tag + "2 pinned local stages at once, 1 CPU each, folders (the machine's ceiling)",
+                     f"{pair_rate:.2f} frame-views/s together; efficiency {pair_rate / (2 * base):.2f} "
+                     "(" + ", ".join(f"{p['seconds']:.1f}" for p in pair) + " s)"))
+    with _Cpu() as cpu:
+        seconds, frame_views = _render_label(local, args, None)
+    rate = frame_views / seconds
+    rows.append((tag + "local stage, 1 process, unpinned, folder",
+                 f"{rate:.2f} frame-views/s (x{rate / base:.2f}; {cpu.cores:.2f} cores busy, "
+                 f"{cpu.busy / frame_views * 1000:.0f} CPU-ms a frame-view; by process: "
+                 f"{cpu.split(frame_views)})"))
+    for n, target in ((int(w), t) for w in args.workers.split(",") for t in args.targets.split(",")):
+        url = f"s3://{BUCKET}/{tmp.name}-ray{n}" if target == "s3" else str(tmp / f"bench-ray{n}")
+        _record(url, categories, instances, args.fps)
+        with ray_head(extra_env=ONE_THREAD, cpus=n, token=token) as head:
+            os.environ.update(head.env)
+            from contactart_data.scale import RayOptions, TaskTiming, run_units
+
+            options = RayOptions(address=head.address)
+            from contactart_data.scale import connect
+
+            connect(options)
+            warmed = _warm_workers(n)
+            with _Cpu(s3.proc.pid if target == "s3" else None) as cpu:
+                seconds, frame_views = _render_label(url, args, options)
+            rate = frame_views / seconds
+            efficiencies.setdefault(f"ray, {n} worker(s), {target}", []).append(rate / (n * base))
+            rows.append((tag + f"ray, {n} worker(s), {target}", f"{rate:.2f} frame-views/s ({frame_views} in {seconds:.1f} s); "
+                         f"efficiency {rate / (n * base):.2f}; {cpu.cores:.2f} cores busy, "
+                         f"{cpu.busy / frame_views * 1000:.0f} CPU-ms a frame-view, of which the S3 server "
+                         f"{cpu.server / frame_views * 1000:.0f} ({warmed}); by process: "
+                         f"{cpu.split(frame_views)}"))
+            if n == max(int(w) for w in args.workers.split(",")) and target == "s3" and args.noop_tasks and noop:
+                from contactart_data.store import Dataset
+
+                ds = Dataset.open(url)
+                timing = TaskTiming()
+
+                start = time.perf_counter()
+                for _ in run_units(ds, range(args.noop_tasks), noop_unit, (1024,), options,
+                                   lambda _unit, _result: "noop", timing=timing):
+                    pass
+                wall = time.perf_counter() - start
+                rows.append((tag + f"per-task overhead, {n} workers, s3 ({args.noop_tasks} no-op tasks)",
+                             f"{wall / args.noop_tasks * 1000:.0f} ms a task end to end; driver: fork "
+                             f"{timing.fork / timing.units * 1000:.1f} ms, merge + commit "
+                             f"{timing.merge_commit / timing.units * 1000:.1f} ms"))
+            import ray
+
+            ray.shutdown()
+    return per_episode
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run the benchmark and print its table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -231,6 +311,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--forks", type=int, default=100)
     parser.add_argument("--workers", default="1,2", help="Ray head sizes (CPUs) to measure")
     parser.add_argument("--targets", default="s3", help="s3, folder or s3,folder: where the Ray runs write")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="measure the baseline and every configuration this many times, alternated; "
+                             "report the median efficiency (the machine's speed drifts)")
     parser.add_argument("--pair", action="store_true",
                         help="also run two pinned local stages at once, one per CPU: the machine's own ceiling")
     parser.add_argument("--local-only", default=None, metavar="FOLDER", help=argparse.SUPPRESS)
@@ -252,7 +335,7 @@ def main(argv: list[str] | None = None) -> None:
     os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # before Ray is first imported (it reads it then)
     sys.path.insert(0, str(REPO / "tests"))
     import cv2
-    from scale_fixtures import BUCKET, ray_head, seaweedfs
+    from scale_fixtures import BUCKET, seaweedfs
 
     cv2.setNumThreads(1)
     token = secrets.token_hex(32)  # one for every head: a driver process keeps the first token it read
@@ -263,67 +346,16 @@ def main(argv: list[str] | None = None) -> None:
     try:
         with seaweedfs(tmp) as s3:
             os.environ.update(s3.env)
-            # local baseline
-            local = str(tmp / "local")
-            _record(local, categories, instances, args.fps)
-            _, first = warm_renderer()  # every configuration is timed with its renderers started
-            rows.append(("renderer start-up + first frame, once per process", f"{first:.1f} s (not timed below)"))
-            pinned = _local_pinned(args, tmp)
-            base = pinned["frame_views"] / pinned["seconds"]
-            rows.append(("local stage, 1 process pinned to 1 CPU, folder (the baseline)",
-                         f"{base:.2f} frame-views/s ({pinned['frame_views']} in {pinned['seconds']:.1f} s)"))
-            per_episode = pinned["seconds"] / (instances * len(categories))
-            if args.pair:
-                pair = _local_pinned_pair(args, tmp)
-                pair_rate = sum(p["frame_views"] for p in pair) / max(p["seconds"] for p in pair)
-                rows.append(("2 pinned local stages at once, 1 CPU each, folders (the machine's ceiling)",
-                             f"{pair_rate:.2f} frame-views/s together; efficiency {pair_rate / (2 * base):.2f} "
-                             "(" + ", ".join(f"{p['seconds']:.1f}" for p in pair) + " s)"))
-            with _Cpu() as cpu:
-                seconds, frame_views = _render_label(local, args, None)
-            rate = frame_views / seconds
-            rows.append(("local stage, 1 process, unpinned, folder",
-                         f"{rate:.2f} frame-views/s (x{rate / base:.2f}; {cpu.cores:.2f} cores busy, "
-                         f"{cpu.busy / frame_views * 1000:.0f} CPU-ms a frame-view; by process: "
-                         f"{cpu.split(frame_views)})"))
-            for n, target in ((int(w), t) for w in args.workers.split(",") for t in args.targets.split(",")):
-                url = f"s3://{BUCKET}/bench-ray{n}" if target == "s3" else str(tmp / f"bench-ray{n}")
-                _record(url, categories, instances, args.fps)
-                with ray_head(extra_env=ONE_THREAD, cpus=n, token=token) as head:
-                    os.environ.update(head.env)
-                    from contactart_data.scale import RayOptions, TaskTiming, run_units
-
-                    options = RayOptions(address=head.address)
-                    from contactart_data.scale import connect
-
-                    connect(options)
-                    warmed = _warm_workers(n)
-                    with _Cpu(s3.proc.pid if target == "s3" else None) as cpu:
-                        seconds, frame_views = _render_label(url, args, options)
-                    rate = frame_views / seconds
-                    rows.append((f"ray, {n} worker(s), {target}", f"{rate:.2f} frame-views/s ({frame_views} in {seconds:.1f} s); "
-                                 f"efficiency {rate / (n * base):.2f}; {cpu.cores:.2f} cores busy, "
-                                 f"{cpu.busy / frame_views * 1000:.0f} CPU-ms a frame-view, of which the S3 server "
-                                 f"{cpu.server / frame_views * 1000:.0f} ({warmed}); by process: "
-                                 f"{cpu.split(frame_views)}"))
-                    if n == max(int(w) for w in args.workers.split(",")) and target == "s3" and args.noop_tasks:
-                        from contactart_data.store import Dataset
-
-                        ds = Dataset.open(url)
-                        timing = TaskTiming()
-
-                        start = time.perf_counter()
-                        for _ in run_units(ds, range(args.noop_tasks), noop_unit, (1024,), options,
-                                           lambda _unit, _result: "noop", timing=timing):
-                            pass
-                        wall = time.perf_counter() - start
-                        rows.append((f"per-task overhead, {n} workers, s3 ({args.noop_tasks} no-op tasks)",
-                                     f"{wall / args.noop_tasks * 1000:.0f} ms a task end to end; driver: fork "
-                                     f"{timing.fork / timing.units * 1000:.1f} ms, merge + commit "
-                                     f"{timing.merge_commit / timing.units * 1000:.1f} ms"))
-                    import ray
-
-                    ray.shutdown()
+            efficiencies: dict[str, list[float]] = {}
+            for rnd in range(args.rounds):
+                tag = f"round {rnd + 1}: " if args.rounds > 1 else ""
+                per_episode = _round(args, tmp / f"round{rnd}", s3, token, categories, instances, rows, tag,
+                                     efficiencies, noop=rnd == args.rounds - 1)
+            if args.rounds > 1:
+                for name, values in efficiencies.items():
+                    rows.append((f"median over {args.rounds} rounds: {name}",
+                                 f"efficiency {statistics.median(values):.2f} (rounds: "
+                                 + ", ".join(f"{v:.2f}" for v in values) + ")"))
             if args.forks:
                 rows += _fork_rows(tmp, args.forks, BUCKET)
             rows.append(("per-episode render + label, local, 1 core", f"{per_episode:.1f} s at these settings"))
