@@ -20,7 +20,7 @@ rate(ray-n) / (n x rate(local, pinned)). The busy CPU of the whole machine (ever
 Ray's daemons included) is reported per frame-view beside each figure.
 
 With `--pair`, two pinned local stages also run at once, one per CPU, each on its own copy of the episodes: the
-machine's own ceiling for two one-core processes that share nothing (docs/scale.md: 0.92-0.97 here). Each row
+machine's own ceiling for two one-core processes that share nothing (docs/scale.md: 0.76-0.99 here, as the machine drifts). Each row
 splits the busy CPU by process (driver, Ray workers, Ray's daemons, S3 server, other).
 
 With `--rounds N`, the baseline and every configuration are measured N times, alternated, each configuration
