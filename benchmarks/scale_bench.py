@@ -20,8 +20,8 @@ rate(ray-n) / (n x rate(local, pinned)). The busy CPU of the whole machine (ever
 Ray's daemons included) is reported per frame-view beside each figure.
 
 With `--pair`, two pinned local stages also run at once, one per CPU, each on its own copy of the episodes: the
-machine's own ceiling for two one-core processes that share nothing (docs/scale.md: 0.76-0.99 here, as the machine drifts). Each row
-splits the busy CPU by process (driver, Ray workers, Ray's daemons, S3 server, other).
+machine's own ceiling for two one-core processes that share nothing (docs/scale.md: 0.76-0.99 here, as the
+machine drifts). Each row splits the busy CPU by process (driver, Ray workers, Ray's daemons, S3 server, other).
 
 With `--rounds N`, the baseline and every configuration are measured N times, alternated, each configuration
 against its own round's baseline, and the median efficiency over rounds is reported: the machine's speed drifts
@@ -234,9 +234,6 @@ def _round(args, tmp: Path, s3, token: str, categories: list[str], instances: in
     tmp.mkdir(parents=True)
     local = str(tmp / "local")
     _record(local, categories, instances, args.fps)
-    if not tag or tag.startswith("round 1:"):
-        _, first = warm_renderer()  # every configuration is timed with its renderers started
-        rows.append(("renderer start-up + first frame, once per process", f"{first:.1f} s (not timed below)"))
     pinned = _local_pinned(args, tmp)
     base = pinned["frame_views"] / pinned["seconds"]
     rows.append((tag + "local stage, 1 process pinned to 1 CPU, folder (the baseline)",
@@ -245,9 +242,10 @@ def _round(args, tmp: Path, s3, token: str, categories: list[str], instances: in
     if args.pair:
         pair = _local_pinned_pair(args, tmp)
         pair_rate = sum(p["frame_views"] for p in pair) / max(p["seconds"] for p in pair)
-        efficiencies.setdefault("2 pinned local stages", []).append(pair_rate / (2 * base))
+        efficiency = pair_rate / (2 * base)
+        efficiencies.setdefault("2 pinned local stages", []).append(efficiency)
         rows.append((tag + "2 pinned local stages at once, 1 CPU each, folders (the machine's ceiling)",
-                     f"{pair_rate:.2f} frame-views/s together; efficiency {pair_rate / (2 * base):.2f} "
+                     f"{pair_rate:.2f} frame-views/s together; efficiency {efficiency:.2f} "
                      "(" + ", ".join(f"{p['seconds']:.1f}" for p in pair) + " s)"))
     with _Cpu() as cpu:
         seconds, frame_views = _render_label(local, args, None)
@@ -261,19 +259,19 @@ def _round(args, tmp: Path, s3, token: str, categories: list[str], instances: in
         _record(url, categories, instances, args.fps)
         with ray_head(extra_env=ONE_THREAD, cpus=n, token=token) as head:
             os.environ.update(head.env)
-            from contactart_data.scale import RayOptions, TaskTiming, run_units
+            from contactart_data.scale import RayOptions, TaskTiming, connect, run_units
 
             options = RayOptions(address=head.address)
-            from contactart_data.scale import connect
-
             connect(options)
             warmed = _warm_workers(n)
             with _Cpu(s3.proc.pid if target == "s3" else None) as cpu:
                 seconds, frame_views = _render_label(url, args, options)
             rate = frame_views / seconds
-            efficiencies.setdefault(f"ray, {n} worker(s), {target}", []).append(rate / (n * base))
-            rows.append((tag + f"ray, {n} worker(s), {target}", f"{rate:.2f} frame-views/s ({frame_views} in {seconds:.1f} s); "
-                         f"efficiency {rate / (n * base):.2f}; {cpu.cores:.2f} cores busy, "
+            efficiency = rate / (n * base)
+            efficiencies.setdefault(f"ray, {n} worker(s), {target}", []).append(efficiency)
+            rows.append((tag + f"ray, {n} worker(s), {target}",
+                         f"{rate:.2f} frame-views/s ({frame_views} in {seconds:.1f} s); "
+                         f"efficiency {efficiency:.2f}; {cpu.cores:.2f} cores busy, "
                          f"{cpu.busy / frame_views * 1000:.0f} CPU-ms a frame-view, of which the S3 server "
                          f"{cpu.server / frame_views * 1000:.0f} ({warmed}); by process: "
                          f"{cpu.split(frame_views)}"))
@@ -346,6 +344,8 @@ def main(argv: list[str] | None = None) -> None:
     try:
         with seaweedfs(tmp) as s3:
             os.environ.update(s3.env)
+            _, first = warm_renderer()  # every configuration is timed with its renderers started
+            rows.append(("renderer start-up + first frame, once per process", f"{first:.1f} s (not timed below)"))
             efficiencies: dict[str, list[float]] = {}
             for rnd in range(args.rounds):
                 tag = f"round {rnd + 1}: " if args.rounds > 1 else ""

@@ -19,6 +19,7 @@ import pytest
 import yaml
 from conftest import SMALL_RECIPE
 from prerequisites import missing
+from processes import popen_as_from_a_terminal
 from scale_fixtures import BUCKET, SECRET, group_pids, non_loopback_sockets, ray_head, seaweedfs
 from store_fixtures import assert_stores_identical
 
@@ -220,8 +221,6 @@ def test_killed_driver_resumes(cluster, small_dataset, tmp_path, how):
     again: what it had committed is valid, and the store ends equal to the local run, nothing lost or
     duplicated."""
     import signal
-
-    from processes import popen_as_from_a_terminal
 
     from contactart_data.store import Dataset
     from contactart_data.store.validate import validate
