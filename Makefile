@@ -8,7 +8,7 @@ setup:
 
 test: setup
 	$(VENV)/bin/ruff check contactart_data tests benchmarks tools docs
-	$(PY) -m pytest -q -ra
+	$(PY) -m pytest -q -ra --durations=25
 
 demo: setup
 	bash .ci/demo.sh

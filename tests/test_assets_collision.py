@@ -4,6 +4,8 @@ fidelity stored in the metadata, procedural cylinders that collide as themselves
 from __future__ import annotations
 
 import json
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -32,18 +34,36 @@ def _slab(lo, hi) -> trimesh.Trimesh:
     return trimesh.creation.box(extents=hi - lo, transform=make_pose(translation=(lo + hi) / 2))
 
 
+def _open_box_mesh(lo=(-0.5, -0.5, 0.0), hi=(0.5, 0.5, 0.8), wall: float = WALL) -> trimesh.Trimesh:
+    """An open-top box as one watertight surface: outer bottom and walls, the rim, inner walls and floor. Manifold,
+    so CoACD skips its remeshing: 14 pieces in ~9 s (the same box as five overlapping slabs took ~140 s: the
+    shared PartNet objects and the side-by-side test below exercise the remeshing path)."""
+    (x0, y0, z0), (x1, y1, z1) = lo, hi
+
+    def ring(a0, b0, a1, b1, z):
+        return [(a0, b0, z), (a1, b0, z), (a1, b1, z), (a0, b1, z)]
+
+    vertices = np.array(ring(x0, y0, x1, y1, z0) + ring(x0, y0, x1, y1, z1)
+                        + ring(x0 + wall, y0 + wall, x1 - wall, y1 - wall, z1)
+                        + ring(x0 + wall, y0 + wall, x1 - wall, y1 - wall, z0 + wall))
+    outer_bottom, outer_top, inner_top, inner_bottom = 0, 4, 8, 12
+    quads = [(0, 3, 2, 1), (12, 13, 14, 15)]  # outer bottom, inner floor
+    for i in range(4):
+        j = (i + 1) % 4
+        quads += [(outer_bottom + i, outer_bottom + j, outer_top + j, outer_top + i),  # outer wall
+                  (outer_top + i, outer_top + j, inner_top + j, inner_top + i),  # rim
+                  (inner_top + i, inner_top + j, inner_bottom + j, inner_bottom + i)]  # inner wall
+    mesh = trimesh.Trimesh(vertices, [f for a, b, c, d in quads for f in ((a, b, c), (a, c, d))])
+    mesh.fix_normals()
+    return mesh
+
+
 def open_box_object(folder: Path) -> Path:
     """A PartNet-Mobility-like folder: the body is an open-top box (floor and four walls in one mesh, which
     SAPIEN would collide as one solid hull), the door a plate on its front on a vertical hinge."""
     (folder / "textured_objs").mkdir(parents=True)
     h = 0.8
-    body = trimesh.util.concatenate([
-        _slab([-0.5, -0.5, 0.0], [0.5, 0.5, WALL]),  # floor
-        _slab([-0.5, -0.5, WALL], [-0.5 + WALL, 0.5, h]), _slab([0.5 - WALL, -0.5, WALL], [0.5, 0.5, h]),
-        _slab([-0.5 + WALL, -0.5, WALL], [0.5 - WALL, -0.5 + WALL, h]),
-        _slab([-0.5 + WALL, 0.5 - WALL, WALL], [0.5 - WALL, 0.5, h]),
-    ])
-    body.export(folder / "textured_objs" / "body.obj")
+    _open_box_mesh(hi=(0.5, 0.5, h)).export(folder / "textured_objs" / "body.obj")
     _slab([0.0, 0.0, 0.0], [WALL, 1.0, h]).export(folder / "textured_objs" / "door.obj")
     mesh = '<geometry><mesh filename="textured_objs/{}.obj"/></geometry>'
     (folder / "mobility.urdf").write_text(f"""<?xml version="1.0"?>
@@ -75,16 +95,40 @@ def open_box(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def open_box_imported(open_box, tmp_path_factory) -> tuple[Path, list[str]]:
-    """The open box imported once with CoACD (one run: ~140 s on this VM; the session's shared cache does not
-    hold it yet, and keeps it after), and the `what` of every decomposition that import ran. The hollow-collision
-    test collides it, and its `collision="original"` import, which decomposes too (the volume reference), finds
-    the pieces in the shared cache; the determinism test compares a second decomposition, without any cache,
-    with it. Two CoACD runs of the box in all; each test decomposing on its own took four (~9 min)."""
+def open_box_imported(open_box, tmp_path_factory) -> tuple[Path, list[str], Path, list[str]]:
+    """The open box imported twice with CoACD, side by side in two threads, each import's decomposition started
+    only once both have reached theirs (a barrier), so each computed its pieces with no cache to find (the
+    session's shared cache does not hold the box yet, and keeps it after); returns (folder, `what` of each
+    decomposition) of both. The hollow-collision test collides the first, and its `collision="original"`
+    import, which decomposes too (the volume reference), finds the pieces in the shared cache; the determinism
+    test compares the two. Two CoACD runs of the box in all, at once (~9 s each, the box being one manifold
+    surface)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    barrier = threading.Barrier(2, timeout=900)
+    calls: dict[str, list[str]] = {"first": [], "second": []}
+    importing = threading.local()  # which import the thread running a decomposition works for
+    real_decomposed, real_decompose = partnet_mod._decomposed, partnet_mod.decompose
+
+    def decomposed(mesh, tmp, previous, what):
+        importing.name = next(name for name in calls if f"openbox-{name}" in str(tmp))
+        return real_decomposed(mesh, tmp, previous, what)
+
+    def side_by_side(*args, **kw):
+        calls[importing.name].append(kw.get("what"))
+        barrier.wait()  # both imports found no cache: the two runs are independent
+        return real_decompose(*args, **kw)
+
+    def run(name: str) -> tuple[Path, list[str]]:
+        folder = import_partnet(open_box, tmp_path_factory.mktemp(f"openbox-{name}") / "a", collision="coacd")
+        return folder, calls[name]
+
     with pytest.MonkeyPatch.context() as mp:
-        calls = _count_decompositions(mp)
-        folder = import_partnet(open_box, tmp_path_factory.mktemp("openbox-coacd") / "a", collision="coacd")
-    return folder, calls
+        mp.setattr(partnet_mod, "_decomposed", decomposed)
+        mp.setattr(partnet_mod, "decompose", side_by_side)
+        with ThreadPoolExecutor(2) as pool:
+            first, second = pool.map(run, ["first", "second"])
+    return (*first, *second)
 
 
 def _count_decompositions(mp: pytest.MonkeyPatch) -> list[str]:
@@ -121,7 +165,7 @@ def _probe_rest_height(asset: Path) -> float:
 
 
 def test_open_box_collides_hollow_after_decomposition(open_box, open_box_imported, tmp_path):
-    coacd, _ = open_box_imported
+    coacd = open_box_imported[0]
     original = import_partnet(open_box, tmp_path / "original", collision="original")
     floor = WALL * 0.5 / 1.0  # the floor's top in metres (scale 0.5 m per PartNet unit)
     rim = load_asset_meta(coacd)["bbox"]["max"][2]
@@ -139,21 +183,118 @@ def test_open_box_collides_hollow_after_decomposition(open_box, open_box_importe
 
 def test_decomposition_is_cached_and_deterministic(open_box, open_box_imported, tmp_path, monkeypatch):
     monkeypatch.delenv(partnet_mod.SHARED_CACHE_ENV, raising=False)
-    first, first_calls = open_box_imported
-    assert len(first_calls) == 1, first_calls  # the body; the door plate is convex, collided as it is
+    first, first_calls, fresh, fresh_calls = open_box_imported
+    body = "visual 0 of link link_1 (textured_objs/body.obj)"
+    # the body, in each import; the door plate is convex, collided as it is
+    assert first_calls == [body] and fresh_calls == [body], (first_calls, fresh_calls)
     calls = _count_decompositions(monkeypatch)
     pieces = {p.relative_to(first): p.read_bytes() for p in sorted((first / "collision").rglob("*.obj"))}
     assert pieces
     again = import_partnet(open_box, first.parent)  # the same folder: its cache
     assert calls == [], "a second import ran CoACD again"
     assert {p.relative_to(again): p.read_bytes() for p in sorted((again / "collision").rglob("*.obj"))} == pieces
-    fresh = import_partnet(open_box, tmp_path / "b")  # no cache: CoACD again, the same pieces (seeded)
-    assert len(calls) == 1
+    # The other import ran CoACD at the same time with no cache (the fixture's barrier): the same pieces (seeded).
     assert {p.relative_to(fresh): p.read_bytes() for p in sorted((fresh / "collision").rglob("*.obj"))} == pieces
     urdf = (fresh / "object.urdf").read_text()
     assert "textured_objs/body.obj" not in urdf.split("<collision>")[1] and "collision/" in urdf
     with pytest.raises(AssetError, match="unknown collision method 'vhacd'"):
         import_partnet(open_box, tmp_path / "c", collision="vhacd")
+
+
+def _l_prism(x0: float, z0: float, arm: float = 0.3, bar: float = 0.05, height: float = 0.4,
+             depth: float = 0.6) -> trimesh.Trimesh:
+    """A watertight L-shaped bracket (an L in the xz-plane extruded along y): concave, and manifold, so CoACD
+    skips its remeshing and splits it in ~2 s."""
+    poly = np.array([(0, 0), (arm, 0), (arm, bar), (bar, bar), (bar, height), (0, height)]) + (x0, z0)
+    n = len(poly)
+    vertices = np.array([(x, y, z) for y in (-depth / 2, depth / 2) for x, z in poly])
+    faces = [(0, i, i + 1) for i in range(1, n - 1)] + [(n, n + i + 1, n + i) for i in range(1, n - 1)]
+    for i in range(n):
+        j = (i + 1) % n
+        faces += [(i, j, n + j), (i, n + j, n + i)]
+    mesh = trimesh.Trimesh(vertices, faces)
+    mesh.fix_normals()
+    return mesh
+
+
+def _two_concave_object(folder: Path) -> Path:
+    """A PartNet-like safe whose body has two concave visual meshes (L-shaped brackets) and a convex door plate."""
+    (folder / "textured_objs").mkdir(parents=True)
+    # Left: two overlapping slabs, not manifold, so CoACD remeshes it first (~20 s), as it does PartNet's meshes;
+    # right: a watertight L (~2 s). Both paths must give the same pieces in any order.
+    trimesh.util.concatenate([_slab([-0.5, -0.3, 0.0], [-0.2, 0.3, 0.05]),
+                              _slab([-0.5, -0.3, 0.0], [-0.45, 0.3, 0.4])]).export(folder / "textured_objs" / "left.obj")
+    _l_prism(0.2, 0.3).export(folder / "textured_objs" / "right.obj")
+    _slab([0.0, 0.0, 0.0], [WALL, 0.6, 0.7]).export(folder / "textured_objs" / "door.obj")
+    mesh = '<geometry><mesh filename="textured_objs/{}.obj"/></geometry>'
+    (folder / "mobility.urdf").write_text(f"""<?xml version="1.0"?>
+<robot name="brackets">
+  <link name="base"/>
+  <link name="link_1">
+    <visual><origin xyz="0 0 0"/>{mesh.format("left")}</visual>
+    <visual><origin xyz="0 0 0"/>{mesh.format("right")}</visual>
+    <collision><origin xyz="0 0 0"/>{mesh.format("left")}</collision>
+  </link>
+  <joint name="joint_1" type="fixed"><parent link="base"/><child link="link_1"/></joint>
+  <link name="link_0">
+    <visual><origin xyz="0 0 0"/>{mesh.format("door")}</visual>
+    <collision><origin xyz="0 0 0"/>{mesh.format("door")}</collision>
+  </link>
+  <joint name="joint_0" type="revolute">
+    <origin xyz="-0.55 -0.3 0"/><axis xyz="0 0 -1"/><parent link="link_1"/><child link="link_0"/>
+    <limit lower="0" upper="1.57"/>
+  </joint>
+</robot>
+""")
+    (folder / "semantics.txt").write_text("link_0 hinge door\nlink_1 static body\n")
+    (folder / "meta.json").write_text(json.dumps({"model_cat": "Safe"}))
+    return folder
+
+
+def test_decompositions_side_by_side_give_the_same_asset(tmp_path, monkeypatch):
+    """`jobs=2` runs an import's CoACD runs at once (both brackets here), `jobs=1` one after the other; the two
+    assets are byte for byte the same, and progress is reported once per decomposed mesh. The two imports run at
+    the same time (threads), each computing its own pieces."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    monkeypatch.delenv(partnet_mod.SHARED_CACHE_ENV, raising=False)  # each import computes its own pieces
+    source = _two_concave_object(tmp_path / "src" / "9002")
+    runs: dict[int, list[tuple[float, float]]] = {1: [], 2: []}  # per import: (start, end) of each CoACD run
+    importing = threading.local()
+    real_decomposed, real_decompose = partnet_mod._decomposed, partnet_mod.decompose
+
+    def decomposed(mesh, tmp, previous, what):
+        importing.jobs = 1 if "jobs1" in str(tmp) else 2
+        return real_decomposed(mesh, tmp, previous, what)
+
+    def timed(*args, **kw):
+        start = time.monotonic()
+        try:
+            return real_decompose(*args, **kw)
+        finally:
+            runs[importing.jobs].append((start, time.monotonic()))
+
+    monkeypatch.setattr(partnet_mod, "_decomposed", decomposed)
+    monkeypatch.setattr(partnet_mod, "decompose", timed)
+    progress: dict[int, list] = {1: [], 2: []}
+
+    def run(jobs: int) -> Path:
+        return import_partnet(source, tmp_path / f"jobs{jobs}", jobs=jobs,
+                              on_link=lambda done, total, link: progress[jobs].append((done, total, link)))
+
+    with ThreadPoolExecutor(2) as pool:
+        assets = dict(zip((1, 2), pool.map(run, (1, 2)), strict=True))
+    (a1, b1), (a2, b2) = (sorted(runs[jobs]) for jobs in (1, 2))
+    assert b1[0] >= a1[1], runs[1]  # jobs=1: the second run started after the first ended
+    assert b2[0] < a2[1], runs[2]  # jobs=2: both ran at once
+    assert progress[1] == progress[2] == [(1, 2, "link_1"), (2, 2, "link_1")]
+
+    def files(folder: Path) -> dict[str, bytes]:
+        return {str(f.relative_to(folder)): f.read_bytes() for f in sorted(folder.rglob("*")) if f.is_file()}
+
+    one, two = files(assets[1]), files(assets[2])
+    assert len([f for f in one if f.startswith("collision/") and f.endswith(".obj")]) >= 4  # 2+ pieces each
+    assert one == two
 
 
 def test_shared_partnet_objects_meet_the_fidelity_goal(partnet_dir, tmp_path):

@@ -86,13 +86,19 @@ def generate(category: str, count: int, seed: int, out_dir: Path) -> None:
     help="coacd: collide CoACD's convex pieces of each link (computed once, cached in the asset folder); "
     "original: PartNet's collision meshes, each collided as its convex hull.",
 )
+@click.option(
+    "--jobs",
+    type=click.IntRange(min=1),
+    default=None,
+    help="CoACD runs at once [default: one per CPU, at most 8; each may hold ~2 GB].",
+)
 def import_cmd(paths: tuple[Path, ...], out_dir: Path, category: str | None, scale: float | None,
-               collision: str) -> None:
+               collision: str, jobs: int | None) -> None:
     """Import PartNet-Mobility object folders (mobility.urdf, textured_objs/, semantics.txt, meta.json).
 
     Each becomes <category>-pm<id> in the canonical frame (+z up, +x front, metres), with its meshes copied.
-    Each link's collision mesh is decomposed into convex pieces by CoACD (4-100 s a link on 2 cores, once: a
-    re-import reuses the pieces kept in the asset folder); meta.json records the method and how far the
+    Each link's collision mesh is decomposed into convex pieces by CoACD (1-100 s a mesh, --jobs at once; once:
+    a re-import reuses the pieces kept in the asset folder); meta.json records the method and how far the
     collision surface lies from the visual one (`contactart assets list` shows it).
 
     \b
@@ -108,10 +114,10 @@ def import_cmd(paths: tuple[Path, ...], out_dir: Path, category: str | None, sca
         links = progress.add_task("decomposing collisions", total=None)
         for path in paths:
             def on_link(done: int, total: int, name: str, path=path) -> None:
-                progress.update(links, completed=done, total=total, description=f"{path.name}: link {name}")
+                progress.update(links, completed=done, total=total, description=f"{path.name}: link {name} decomposed")
 
             written.append(import_partnet(path, out_dir, category=category, scale=scale, collision=collision,
-                                          on_link=on_link))
+                                          on_link=on_link, jobs=jobs))
             progress.advance(task)
     for folder in written:
         click.echo(f"wrote {folder}")

@@ -14,6 +14,7 @@ import json
 import os
 import re
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -250,6 +251,10 @@ HULL_TOLERANCE = 0.002
 # A folder of decompositions shared by every import on this machine (keyed like the asset folder's own cache),
 # for example the test suite's, so that re-importing the same meshes elsewhere does not run CoACD again.
 SHARED_CACHE_ENV = "CONTACTART_COACD_CACHE"
+# CoACD runs one busy thread most of the time (~1.0 core per run measured on this project's VM, 2026-12-22), so an
+# import runs its meshes' decompositions side by side, one per CPU: the three shared objects' 30 runs took 330 s
+# one at a time. Capped because each run holds up to ~1.8 GB (RSS of the largest, microwave 7310's body).
+DEFAULT_JOBS_MAX = 8
 
 
 def hull_deviation(mesh: trimesh.Trimesh, samples: int = 1000) -> float:
@@ -280,7 +285,8 @@ def _decomposed(mesh: trimesh.Trimesh, tmp: Path, previous: Path, what: str) -> 
         trimesh.Trimesh(v, f, process=False).export(dest / f"piece_{j:03d}.obj", file_type="obj")
     (dest / "done").write_text(json.dumps({"pieces": len(pieces), "params": COACD_PARAMS}) + "\n")
     if shared is not None:
-        tmp_shared = shared.with_name(f".{key}.{os.getpid()}.tmp")
+        # Named per thread too: two imports in one process (threads) may finish the same key together.
+        tmp_shared = shared.with_name(f".{key}.{os.getpid()}.{threading.get_ident()}.tmp")
         shutil.copytree(dest, tmp_shared, dirs_exist_ok=True)
         with contextlib.suppress(OSError):  # another process got there first: the same pieces
             os.replace(tmp_shared, shared)
@@ -288,49 +294,81 @@ def _decomposed(mesh: trimesh.Trimesh, tmp: Path, previous: Path, what: str) -> 
     return rel
 
 
-def _decompose_links(robot: Robot, tmp: Path, previous: Path, on_link=None) -> tuple[dict, dict]:
+def default_jobs() -> int:
+    """CoACD runs at once by default: one per CPU this process may use, at most DEFAULT_JOBS_MAX."""
+    return max(1, min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1,
+                      DEFAULT_JOBS_MAX))
+
+
+def _decompose_all(meshes: list[tuple[trimesh.Trimesh, str, str]], tmp: Path, previous: Path, jobs: int,
+                   on_link=None) -> None:
+    """CoACD's pieces of every (mesh, what, link) into tmp (`_decomposed`), `jobs` subprocesses at a time; each
+    mesh's pieces are seeded and its own, so the order they finish in changes nothing. `on_link(done, total,
+    link)` after each."""
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+
+    todo: dict[str, tuple[trimesh.Trimesh, str, str]] = {}
+    for mesh, what, link in meshes:  # one run per distinct mesh: two visuals may be the same file
+        todo.setdefault(cache_key(mesh.vertices, mesh.faces, COACD_PARAMS), (mesh, what, link))
+    if not todo:
+        return
+    pool = ThreadPoolExecutor(max_workers=max(1, min(jobs, len(todo))), thread_name_prefix="coacd")
+    try:
+        futures = {pool.submit(_decomposed, mesh, tmp, previous, what): link for mesh, what, link in todo.values()}
+        for done, future in enumerate(as_completed(futures), 1):
+            future.result()  # an AssetError of CoACD's, naming the mesh
+            if on_link is not None:
+                on_link(done, len(todo), futures[future])
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # after a failure, start no more runs
+
+
+def _decompose_links(robot: Robot, tmp: Path, previous: Path, on_link=None,
+                     jobs: int = 1) -> tuple[dict, dict]:
     """Per link (that has collisions), the collision elements physics should use, made from its visual meshes:
     each mesh whose convex hull stays within HULL_TOLERANCE of it (p95) as it is, every other one as CoACD's
-    convex pieces of it (written to tmp/collision/<key>/piece_<i>.obj) unless those lie no closer to it (p95)
-    than its hull. Returns ({link: [Geom]}, {link: summed volume of those convex pieces, the volume-ratio
-    reference})."""
-    geoms, volumes = {}, {}
+    convex pieces of it (written to tmp/collision/<key>/piece_<i>.obj; `jobs` CoACD runs at once) unless those
+    lie no closer to it (p95) than its hull. Returns ({link: [Geom]}, {link: summed volume of those convex
+    pieces, the volume-ratio reference})."""
     names = [link.name for link in robot.links if link.collisions and link.visuals]
-    for i, name in enumerate(names):
-        geoms[name], volumes[name] = [], 0.0
-        # The visual meshes, not PartNet's collision files: the labels see the visual surface, and collision
-        # files can depart from it (microwave 7310's body: its eight collision parts lie 12-17 mm (p95) off
-        # its visual shell, each convex to within 2 mm).
+    # The visual meshes, not PartNet's collision files: the labels see the visual surface, and collision
+    # files can depart from it (microwave 7310's body: its eight collision parts lie 12-17 mm (p95) off
+    # its visual shell, each convex to within 2 mm).
+    plan = []  # (link, geom, mesh, hull p95, what)
+    for name in names:
         for k, visual in enumerate(robot.link(name).visuals):
             geom = Geom(visual.kind, visual.origin, visual.size, visual.filename)
             mesh = geom_mesh(geom, tmp)
             mesh.merge_vertices()
-            hull = hull_deviation(mesh)
-            keep = hull <= HULL_TOLERANCE
-            if not keep:
-                rel = _decomposed(mesh, tmp, previous, f"visual {k} of link {name} ({geom.filename})")
-                files = sorted((tmp / rel).glob("piece_*.obj"))
-                pieces = [load_mesh_file(f).convex_hull for f in files]
-                _, dist, _ = trimesh.proximity.closest_point(mesh, surface_samples(pieces, 1000))
-                # CoACD's manifold preprocessing offsets its pieces by up to half a voxel (1/100 of the mesh's
-                # size): on a shallow recess the offset pieces lie farther from the mesh than its hull does
-                # (laptop 10211's base plate: hull p95 5.4 mm, pieces 7 mm). Keep the better of the two.
-                keep = float(np.percentile(dist, 95)) >= hull
-            if keep:
-                geoms[name].append(geom)
-                volumes[name] += float(mesh.convex_hull.volume)
-                continue
-            for f, piece in zip(files, pieces, strict=True):
-                geoms[name].append(Geom("mesh", np.eye(4), np.ones(3), str(rel / f.name)))
-                volumes[name] += float(piece.volume)
-        if on_link is not None:
-            on_link(i + 1, len(names), name)
+            plan.append((name, geom, mesh, hull_deviation(mesh), f"visual {k} of link {name} ({geom.filename})"))
+    _decompose_all([(mesh, what, name) for name, _, mesh, hull, what in plan if hull > HULL_TOLERANCE],
+                   tmp, previous, jobs, on_link)
+    geoms: dict[str, list[Geom]] = {name: [] for name in names}
+    volumes = {name: 0.0 for name in names}
+    for name, geom, mesh, hull, what in plan:
+        keep = hull <= HULL_TOLERANCE
+        if not keep:
+            rel = _decomposed(mesh, tmp, previous, what)  # computed above: found in tmp
+            files = sorted((tmp / rel).glob("piece_*.obj"))
+            pieces = [load_mesh_file(f).convex_hull for f in files]
+            _, dist, _ = trimesh.proximity.closest_point(mesh, surface_samples(pieces, 1000))
+            # CoACD's manifold preprocessing offsets its pieces by up to half a voxel (1/100 of the mesh's
+            # size): on a shallow recess the offset pieces lie farther from the mesh than its hull does
+            # (laptop 10211's base plate: hull p95 5.4 mm, pieces 7 mm). Keep the better of the two.
+            keep = float(np.percentile(dist, 95)) >= hull
+        if keep:
+            geoms[name].append(geom)
+            volumes[name] += float(mesh.convex_hull.volume)
+            continue
+        for f, piece in zip(files, pieces, strict=True):
+            geoms[name].append(Geom("mesh", np.eye(4), np.ones(3), str(rel / f.name)))
+            volumes[name] += float(piece.volume)
     return geoms, volumes
 
 
 def import_partnet(
     path: str | Path, out_dir: str | Path, category: str | None = None, scale: float | None = None,
-    collision: str = "coacd", on_link=None,
+    collision: str = "coacd", on_link=None, jobs: int | None = None,
 ) -> Path:
     """Import one PartNet-Mobility folder into out_dir/<category>-pm<id>/ and return that folder.
 
@@ -338,7 +376,8 @@ def import_partnet(
     more than HULL_TOLERANCE as CoACD's convex pieces (computed once, kept in the asset folder under
     collision/<hash of mesh and parameters>/ and reused by a later import); "original" keeps PartNet's
     collision meshes (each collided as its convex hull). Both store the collision-to-visual
-    fidelity in the metadata. `on_link(done, total, link)` reports decomposition progress."""
+    fidelity in the metadata. `on_link(done, total, link)` reports decomposition progress: after each mesh
+    decomposed, its link. `jobs`: CoACD runs at once (default `default_jobs()`); the pieces do not depend on it."""
     if collision not in COLLISIONS:
         raise AssetError(f"unknown collision method {collision!r}; use {' or '.join(COLLISIONS)}")
     folder = Path(path)
@@ -381,7 +420,8 @@ def import_partnet(
         # Metadata (and its slot check) first: a part no slot takes fails in a second, before minutes of CoACD.
         describe(placed, tmp, asset_id=asset_id, category=category, source=source, roles=roles,
                  semantics=semantics, targets=targets)
-        convex, volumes = _decompose_links(placed, tmp, Path(out_dir) / asset_id, on_link)
+        convex, volumes = _decompose_links(placed, tmp, Path(out_dir) / asset_id, on_link,
+                                           default_jobs() if jobs is None else jobs)
         fidelity_original = None
         if collision == "coacd":
             fidelity_original = asset_fidelity(placed, tmp, volumes)
