@@ -373,7 +373,9 @@ def test_cli_generate_import_list(partnet_dir, tmp_path):
         main, ["assets", "generate", "--category", "safe", "--count", "2", "--seed", "7", "--out", str(out)]
     )
     assert result.exit_code == 0, result.output
-    result = runner.invoke(main, ["assets", "import", str(partnet_dir / "10211"), "--out", str(out)])
+    result = runner.invoke(main, ["assets", "import", str(partnet_dir / "10211"), "--out", str(out), "--jobs", "0"])
+    assert result.exit_code == 2 and "--jobs" in result.output, result.output
+    result = runner.invoke(main, ["assets", "import", str(partnet_dir / "10211"), "--out", str(out), "--jobs", "2"])
     assert result.exit_code == 0, result.output
     assert [m["id"] for m in list_assets(out)] == ["laptop-pm10211", "safe-0007", "safe-0008"]
     result = runner.invoke(main, ["assets", "list", str(out)], terminal_width=200)
