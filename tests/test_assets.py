@@ -48,8 +48,15 @@ def generated(tmp_path_factory) -> dict[str, list[Path]]:
 
 @pytest.fixture(scope="module")
 def imported(partnet_dir, tmp_path_factory) -> dict[str, Path]:
+    """The three shared objects imported into one folder, the three imports at once (threads; CoACD runs in
+    subprocesses): ~330 s on this VM one decomposition at a time, 229 s two at a time within each import,
+    215 s the three imports at once too (CoACD keeps both cores busy then: it is the work, not the waiting)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     root = tmp_path_factory.mktemp("partnet")
-    return {i: import_partnet(partnet_dir / i, root) for i in PARTNET_IDS}
+    with ThreadPoolExecutor(len(PARTNET_IDS)) as pool:
+        return dict(zip(PARTNET_IDS, pool.map(lambda i: import_partnet(partnet_dir / i, root), PARTNET_IDS),
+                        strict=True))
 
 
 @pytest.fixture(scope="module")
