@@ -2,13 +2,15 @@
 
 VENV := .venv
 PY := $(VENV)/bin/python
+# pytest-xdist workers for `make test` (tests/conftest.py groups the tests; 0 runs them in this process).
+TEST_WORKERS ?= 2
 
 setup:
 	bash .ci/setup.sh
 
 test: setup
 	$(VENV)/bin/ruff check contactart_data tests benchmarks tools docs
-	$(PY) -m pytest -q -ra --durations=25
+	$(PY) -m pytest -q -ra --durations=25 -n $(TEST_WORKERS) --dist loadgroup
 
 demo: setup
 	bash .ci/demo.sh

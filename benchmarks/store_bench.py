@@ -22,10 +22,11 @@ import torch
 from torch.utils.data import DataLoader
 from torch.utils.data import Dataset as TorchDataset
 
-from contactart_data.store import Dataset
+from contactart_data.store import Dataset, read_frames_batch
 from contactart_data.store.synthetic import synthetic_episode
 
 W, H = 640, 480
+BATCH = 8  # samples a batch read (`read_frames_batch`), as a FrameDataset DataLoader with batch_size 8
 
 
 def rendered_like_view(seed: int, n_frames: int) -> tuple[dict, dict]:
@@ -86,7 +87,9 @@ class FrameViews(TorchDataset):
     """One sample = rgb + depth + segmentation of one (view, frame); the store opens lazily per worker.
 
     reader "zarr": the zarr array handles (`arr[t]`, as before 2026-12-21); "frames": `EpisodeReader.read_frames`
-    (one byte-range request per array, all three in one call, decoded without zarr: store/shards.py)."""
+    (one byte-range request per array, all three in one call, decoded without zarr: store/shards.py); "batch":
+    `__getitems__` reads a batch's samples with `read_frames_batch` (every range of the batch in one call, as
+    `FrameDataset` reads a batch)."""
 
     def __init__(self, path: str, episode: str, views: list[str], n_frames: int, reader: str = "zarr"):
         self.path, self.episode, self.reader = path, episode, reader
@@ -126,44 +129,84 @@ class FrameViews(TorchDataset):
             return {"packed": buf, "layout": [(k, str(a.dtype), a.shape[1:]) for k, a in zip(keys, arrays, strict=True)]}
         return {k: torch.from_numpy(self._arrays[(v, k)][t]) for k in keys}
 
+    def __getitems__(self, indices: list[int]):
+        if self.reader != "batch":
+            return [self[i] for i in indices]
+        if self._arrays is None:
+            self._arrays = self._open()
+        keys = ("rgb", "depth", "segmentation")
+        reads = [(self._ep, [f"views/{self.index[i][0]}/{k}" for k in keys], self.index[i][1]) for i in indices]
+        if torch.utils.data.get_worker_info() is None:
+            return [{k: torch.from_numpy(a) for k, a in zip(keys, got.values(), strict=True)}
+                    for got in read_frames_batch(reads)]
+        # In a worker: the batch decodes into one buffer born in shared memory (one segment a batch).
+        arrays = [self._arrays[(self.index[indices[0]][0], k)] for k in keys]
+        sizes = [int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in arrays]
+        buf = torch.empty(0, dtype=torch.uint8)
+        buf = buf.new(buf._typed_storage()._new_shared(sum(sizes) * len(indices)))
+        flat, at, withs = buf.numpy(), 0, []
+        for ep, names, t in reads:
+            out = {}
+            for name, a, n in zip(names, arrays, sizes, strict=True):
+                out[name] = flat[at:at + n].view(a.dtype).reshape(a.shape[1:])
+                at += n
+            withs.append((ep, names, t, out))
+        read_frames_batch(withs)
+        return {"packed": buf, "samples": len(indices),
+                "layout": [(k, str(a.dtype), a.shape[1:]) for k, a in zip(keys, arrays, strict=True)]}
 
-def unpack_sample(sample: dict) -> dict:
-    """The images of a sample from a FrameViews worker, viewed out of its one shared buffer (no copy)."""
-    if "packed" not in sample:
+
+def unpack_sample(sample: dict | list) -> list[dict]:
+    """The samples of a FrameViews worker's sample or batch, viewed out of its one shared buffer (no copy)."""
+    if isinstance(sample, list):
         return sample
-    flat, out, at = sample["packed"].numpy(), {}, 0
-    for k, dtype, shape in sample["layout"]:
-        n = int(np.prod(shape)) * np.dtype(dtype).itemsize
-        out[k] = torch.from_numpy(flat[at:at + n].view(dtype).reshape(shape))
-        at += n
-    return out
+    if "packed" not in sample:
+        return [sample]
+    flat, samples, at = sample["packed"].numpy(), [], 0
+    for _ in range(sample.get("samples", 1)):
+        out = {}
+        for k, dtype, shape in sample["layout"]:
+            n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+            out[k] = torch.from_numpy(flat[at:at + n].view(dtype).reshape(shape))
+            at += n
+        samples.append(out)
+    return samples
 
 
-def read_rate(ds: FrameViews, workers: int, order: list[int]) -> float:
+def _identity(batch):
+    return batch
+
+
+def read_rate(ds: FrameViews, workers: int, order: list[int], batch: int | None = None) -> float:
+    """Samples/s over `order`, one sample at a time (batch None) or `batch` samples a `__getitems__` call."""
     if workers == 0:
         ds._arrays = None
         ds[order[0]]  # open the store outside the timing, as workers do at start-up
         t = time.perf_counter()
-        for i in order:
-            ds[i]
+        if batch is None:
+            for i in order:
+                ds[i]
+        else:
+            for at in range(0, len(order), batch):
+                ds.__getitems__(order[at:at + batch])
         return len(order) / (time.perf_counter() - t)
     loader = DataLoader(
         ds,
-        batch_size=None,
+        batch_size=batch,
         sampler=order,
         num_workers=workers,
         multiprocessing_context="spawn",
         prefetch_factor=4,
         persistent_workers=False,
+        collate_fn=_identity if batch is not None else None,
     )
     it = iter(loader)
-    for _ in range(workers * 2):  # exclude worker start-up (spawn + imports + store open)
+    for _ in range(min(workers * 2, len(loader) - 1)):  # exclude worker start-up (spawn + imports + store open)
         next(it)
     t = time.perf_counter()
     n = 0
     for sample in it:
-        unpack_sample(sample)
-        n += 1
+        n += len(unpack_sample(sample))
     return n / (time.perf_counter() - t)
 
 
@@ -289,6 +332,8 @@ def one_run(folder: Path, n_frames: int, n_views: int, seed: int) -> dict:
     reads = {w: read_rate(fv, w, order * (1 if w == 0 else 2)) for w in (0, 1, 2)}
     fast = FrameViews(str(path), "ep0", view_ids, n_frames, reader="frames")
     reads.update({f"frames{w}": read_rate(fast, w, order * (1 if w == 0 else 2)) for w in (0, 1, 2)})
+    batched = FrameViews(str(path), "ep0", view_ids, n_frames, reader="batch")
+    reads.update({f"batch{w}": read_rate(batched, w, order * (1 if w == 0 else 2), batch=BATCH) for w in (0, 1, 2)})
     raw_order = [fv.index[i] for i in order]
     ceiling = raw_chunk_rate(path, ds, "ep0", view_ids, raw_order)
     flat_files, flat_read = unsharded_variant(folder, views, n_frames, raw_order)
@@ -303,6 +348,9 @@ def one_run(folder: Path, n_frames: int, n_views: int, seed: int) -> dict:
         "frames0": reads["frames0"],
         "frames1": reads["frames1"],
         "frames2": reads["frames2"],
+        "batch0": reads["batch0"],
+        "batch1": reads["batch1"],
+        "batch2": reads["batch2"],
         "ceiling": ceiling,
         "unsharded_files": flat_files,
         "unsharded_read0": flat_read,
@@ -353,6 +401,9 @@ def main() -> None:
         ("read_frames samples/s, 0 workers vs ceiling", med["frames0"], med["ceiling"]),
         ("read_frames samples/s, 1 worker vs ceiling", med["frames1"], med["ceiling"]),
         ("read_frames samples/s, 2 workers vs 2x ceiling", med["frames2"], 2 * med["ceiling"]),
+        (f"batches of {BATCH}, 0 workers vs ceiling", med["batch0"], med["ceiling"]),
+        (f"batches of {BATCH}, 1 worker vs ceiling", med["batch1"], med["ceiling"]),
+        (f"batches of {BATCH}, 2 workers vs 2x ceiling", med["batch2"], 2 * med["ceiling"]),
         ("read MB/s, 2 workers vs raw disk cold read",
          med["read2"] * W * H * 9 / 1e6, med["disk_read_MBps"]),
     ]

@@ -15,6 +15,22 @@ PARTNET = SHARED / "data" / "partnet_mobility"
 HAND_VIDEO = SHARED / "data" / "hand_video" / "hand_clip.mp4"
 
 
+# `make test` runs two pytest-xdist workers with --dist loadgroup; each test is put in a group here. A module's
+# tests stay together (its module fixtures, a Ray head or an S3 server, start once), and every test that uses
+# the shared PartNet objects runs in one worker, after the same CoACD cache: each of their meshes is then
+# decomposed once (~4 min with both cores) and not twice at once in two workers.
+PARTNET_GROUP = "partnet"
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("xdist_group"):
+            continue
+        group = PARTNET_GROUP if "partnet_dir" in getattr(item, "fixturenames", ()) else item.module.__name__
+        item.add_marker(pytest.mark.xdist_group(group))
+
+
 @pytest.fixture(scope="session", autouse=True)
 def coacd_cache(tmp_path_factory):
     """One CoACD cache for the session (assets.partnet.SHARED_CACHE_ENV): each shared PartNet mesh is
@@ -26,7 +42,12 @@ def coacd_cache(tmp_path_factory):
     if old:
         yield Path(old)
         return
-    os.environ[SHARED_CACHE_ENV] = str(tmp_path_factory.mktemp("coacd-cache"))
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # one cache for all workers: their common temp folder
+        folder = tmp_path_factory.getbasetemp().parent / "coacd-cache"
+        folder.mkdir(exist_ok=True)
+        os.environ[SHARED_CACHE_ENV] = str(folder)
+    else:
+        os.environ[SHARED_CACHE_ENV] = str(tmp_path_factory.mktemp("coacd-cache"))
     yield Path(os.environ[SHARED_CACHE_ENV])
     if old is None:
         os.environ.pop(SHARED_CACHE_ENV, None)

@@ -143,8 +143,10 @@ def ray_head(extra_env: dict[str, str] | None = None, cpus: int = 2, token: str 
     token_value, token = token, temp_dir / "token"
     token.write_text(token_value or secrets.token_hex(32))
     gcs, agent = free_ports(2)
+    # CPU slots of its own (scale/cpu_slots.py; the default folder is node-wide): two heads on one machine, as
+    # when `make test` runs two pytest workers, would otherwise pin each other's tasks out of their CPUs.
     env = {"RAY_AUTH_TOKEN_PATH": str(token), "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
-           "RAY_USAGE_STATS_ENABLED": "0"}
+           "RAY_USAGE_STATS_ENABLED": "0", "CONTACTART_CPU_SLOTS": str(temp_dir / "cpu-slots")}
     log = temp_dir / "head.log"
     cmd = [str(VENV_BIN / "ray"), "start", "--head", "--block", f"--port={gcs}", "--node-ip-address=127.0.0.1",
            f"--num-cpus={cpus}", "--num-gpus=0", "--object-store-memory=300000000", "--include-dashboard=false",

@@ -53,7 +53,7 @@ SMOKE = {
     # Its smallest settings (W x H is fixed at 640x480): about 20 s, the slowest of these.
     "store_bench.py": (
         ["--frames", "2", "--views", "1", "--repeats", "1", "--dir", "{tmp}"],
-        r"^read_frames samples/s, 2 workers .*\s\d+\.\d\d$",
+        r"^batches of 8, 2 workers .*\s\d+\.\d\d$",
     ),
     "synthetic_store.py": (
         ["{tmp}/demo", "--episodes", "1"],

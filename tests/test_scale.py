@@ -7,6 +7,7 @@ same recipe run locally into a folder.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import os
 import subprocess
@@ -137,14 +138,18 @@ def _record_only(url: str) -> None:
         record_dataset(url, category, RecordOptions(episodes_per_instance=1, fps=5.0), instances=[0], progress=False)
 
 
-def _task_processes(name: str) -> list:
+def _task_processes(head, name: str) -> list:
+    """The worker processes of this head (descendants of its `ray start`) running task `name`: another Ray on
+    the machine (a second pytest worker's) runs tasks of the same names."""
     import psutil
 
     found = []
-    for p in psutil.process_iter(["pid", "cmdline"]):
-        cmd = p.info["cmdline"] or []
-        if cmd and cmd[0].startswith(f"ray::{name}"):
-            found.append(p)
+    with contextlib.suppress(psutil.Error):
+        for p in psutil.Process(head.proc.pid).children(recursive=True):
+            with contextlib.suppress(psutil.Error):
+                cmd = p.cmdline()
+                if cmd and cmd[0].startswith(f"ray::{name}"):
+                    found.append(p)
     return found
 
 
@@ -191,7 +196,7 @@ def test_killed_worker_is_retried(cluster, small_dataset):
     killed = None
     deadline = time.monotonic() + 240
     while killed is None and time.monotonic() < deadline and proc.poll() is None:
-        running = _task_processes("render_unit")
+        running = _task_processes(head, "render_unit")
         if running:
             time.sleep(1.0)  # inside the task: the scene is being built or frames rendered
             running[0].kill()

@@ -142,3 +142,79 @@ def test_damaged_shard_index_falls_back_to_reads_error(small_dataset, tmp_path):
     with pytest.raises(StoreError) as from_frames:
         ep.read_frames(["views/0/segmentation"], 0)
     assert str(from_frames.value) == str(from_read.value)
+
+
+def _count_store_calls(monkeypatch, ds) -> list[int]:
+    """Wrap the dataset's store so that each get_partial_values call appends its number of ranges."""
+    store = ds.episode(ds.episode_ids()[0])._group.store_path.store
+    calls: list[int] = []
+    real = type(store).get_partial_values
+
+    async def counted(self, prototype, key_ranges):
+        key_ranges = list(key_ranges)
+        calls.append(len(key_ranges))
+        return await real(self, prototype, key_ranges)
+
+    monkeypatch.setattr(type(store), "get_partial_values", counted)
+    return calls
+
+
+def test_read_frames_batch_equals_read_frames_in_one_store_call(small_dataset, monkeypatch):
+    """A batch of reads over two episodes, both views, single frames and frame lists, a non-sharded array and
+    decoding into given buffers: each result byte for byte what read_frames gives alone, fetched with one
+    store call for the shard indexes and one for every chunk of the batch (then one, indexes kept)."""
+    from contactart_data.store import read_frames_batch
+
+    ds = Dataset.open(small_dataset)
+    eids = ds.episode_ids()
+    assert len(eids) == 2
+    reads = []
+    for eid in eids:
+        ep = ds.episode(eid)
+        n = int(ep.attrs["n_frames"])
+        for view in ep.view_ids():
+            names = [f"views/{view}/{k}" for k in IMAGES]
+            reads += [(ep, names, 1), (ep, names, [n - 1, 0, 5]), (ep, names[:2], -1)]
+    reads.append((reads[0][0], ["sim/qpos", "views/0/depth"], [2, 3]))  # zarr for the sim array
+    ref_ds = Dataset.open(small_dataset)
+    refs = [ref_ds.episode(ep.episode_id).read_frames(names, frames) for ep, names, frames in reads]
+    rgb = np.zeros_like(refs[0]["views/0/rgb"])
+    reads.append((reads[0][0], ["views/0/rgb"], 1, {"views/0/rgb": rgb}))
+    refs.append({"views/0/rgb": refs[0]["views/0/rgb"]})
+
+    calls = _count_store_calls(monkeypatch, ds)
+    got = read_frames_batch(reads)
+    assert len(calls) == 2, calls  # the indexes, then the chunks of the whole batch
+    assert got[-1]["views/0/rgb"] is rgb
+    for result, ref in zip(got, refs, strict=True):
+        assert list(result) == list(ref)
+        for name in ref:
+            assert result[name].dtype == ref[name].dtype and result[name].shape == ref[name].shape, name
+            assert result[name].tobytes() == ref[name].tobytes(), name
+    calls.clear()
+    again = read_frames_batch(reads[:-2])
+    assert len(calls) == 1, calls  # read-only snapshot: the shard indexes were kept
+    assert all(a[n].tobytes() == b[n].tobytes() for a, b in zip(again, got, strict=False) for n in a)
+
+
+def test_frame_dataset_batch_equals_its_samples(small_dataset, monkeypatch):
+    """FrameDataset.__getitems__ (what a DataLoader with a batch size calls) gives exactly the samples that
+    indexing one by one gives, and reads the batch's images in one store call."""
+    import torch
+
+    from contactart_data.loaders import FrameDataset
+
+    fd = FrameDataset(small_dataset, split="all", keys=("rgb", "depth", "segmentation"), points=256)
+    idx = [len(fd) - 1, 0, 7, 3, 7]
+    one = [fd[i] for i in idx]
+    calls = _count_store_calls(monkeypatch, fd._store())
+    batch = fd.__getitems__(idx)
+    assert len([c for c in calls if c >= 3 * len(idx)]) == 1, calls  # one call for every image of the batch
+    assert len(batch) == len(one)
+    for a, b in zip(batch, one, strict=True):
+        assert list(a) == list(b)
+        for key in b:
+            if isinstance(b[key], torch.Tensor):
+                assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
+            else:
+                assert a[key] == b[key], key

@@ -27,6 +27,7 @@ from contactart_data.loaders.index import (
     set_name,
 )
 from contactart_data.loaders.targets import set_pose_targets
+from contactart_data.store import read_frames_batch
 from contactart_data.store.location import parse_location
 
 # Label-set arrays a point-cloud sample reads, and the names it returns them under.
@@ -515,6 +516,22 @@ class FrameDataset(_StoreDataset):
         s.update(self._images(k, str(v), t))
         s.update(self._identity(k, str(v), t, idx))
         return _to_tensors(s)
+
+    def __getitems__(self, indices: Sequence[int]) -> list[dict[str, Any]]:
+        """A batch's samples (the DataLoader calls this with a batch's indices), equal to `[self[i] for i in
+        indices]`, with the images of all of them read in one store call (`store.read_frames_batch`: ~0.2 ms
+        a byte range instead of ~0.4 when each sample asks for its three alone)."""
+        rows = [tuple(int(x) for x in self.samples[int(i)]) for i in indices]
+        images = read_frames_batch([(self._episode(k), [f"views/{v}/{key}" for key in self.keys], t)
+                                    for k, v, t in rows])
+        batch = []
+        for i, (k, v, t), got in zip(indices, rows, images, strict=True):
+            s = self._frame(k, str(v), t)
+            s.update({key: (img.astype(np.int64) if key == "segmentation" else img)
+                      for key, img in zip(self.keys, got.values(), strict=True)})
+            s.update(self._identity(k, str(v), t, int(i)))
+            batch.append(_to_tensors(s))
+        return batch
 
 
 class SequenceDataset(PointCloudDataset):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from contactart_data.store.dataset import Dataset, EpisodeReader, Version, WriteBatch
+from contactart_data.store.dataset import Dataset, EpisodeReader, Version, WriteBatch, read_frames_batch
 from contactart_data.store.location import S3Location, dataset_exists, is_s3, parse_location
 from contactart_data.store.schema import SCHEMA_VERSION, ArraySpec, group_specs
 from contactart_data.store.validate import problems, validate
@@ -20,5 +20,6 @@ __all__ = [
     "is_s3",
     "parse_location",
     "problems",
+    "read_frames_batch",
     "validate",
 ]

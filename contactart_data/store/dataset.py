@@ -16,7 +16,7 @@ import shutil
 import tarfile
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -338,6 +338,63 @@ class LazyArray:
         return self.shape[0]
 
 
+@dataclass
+class _FramePlan:
+    """One `read_frames` call on its way through the steps of `read_frames_batch`."""
+
+    reader: EpisodeReader
+    names: tuple[str, ...]
+    ts: list[int]
+    single: bool
+    out: dict[str, np.ndarray]
+    fast: list[tuple[str, shards.FrameLayout]] = field(default_factory=list)
+    frames: dict[str, list[int]] = field(default_factory=dict)
+    need: list[tuple[str, int]] = field(default_factory=list)
+    targets: list[tuple[str, shards.FrameLayout, list]] = field(default_factory=list)
+    result: dict[str, np.ndarray] = field(default_factory=dict)
+    slow: set[str] = field(default_factory=set)
+
+
+def read_frames_batch(reads: Sequence[tuple[EpisodeReader, Sequence[str], int | Sequence[int]]
+                                      | tuple[EpisodeReader, Sequence[str], int | Sequence[int],
+                                              dict[str, np.ndarray] | None]]) -> list[dict[str, np.ndarray]]:
+    """`[reader.read_frames(names, frames, out) for reader, names, frames[, out] in reads]`, with the byte-range
+    requests of all of them in one call per store (two while shard indexes are still to fetch), as a
+    FrameDataset batch reads. icechunk answers a batch of ranges at ~0.2 ms each against ~0.4 ms for three
+    (docs/benchmarks.md, "Store"). Values and errors are exactly read_frames's; readers may be of different
+    episodes of one dataset (one store) or of several."""
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.sync import sync
+
+    plans = [r[0]._plan_frames(r[1], r[2], r[3] if len(r) > 3 else None) for r in reads]
+    by_store: dict[int, list[_FramePlan]] = {}
+    for plan in plans:
+        if plan.fast:
+            by_store.setdefault(id(plan.reader._group.store_path.store), []).append(plan)
+    proto = default_buffer_prototype()
+
+    def fetch(group: list[_FramePlan], step) -> list[list]:
+        asked = [step(plan) for plan in group]
+        store = group[0].reader._group.store_path.store
+        flat = [req for reqs in asked for req in reqs]
+        try:
+            blobs = sync(store.get_partial_values(proto, flat)) if flat else []
+        except _DECODE_ERRORS:  # e.g. an absent shard: zarr reads each and says what is wrong
+            blobs = [None] * len(flat)
+        split, at = [], 0
+        for reqs in asked:
+            split.append(list(blobs[at:at + len(reqs)]))
+            at += len(reqs)
+        return split
+
+    for group in by_store.values():
+        for plan, blobs in zip(group, fetch(group, lambda p: p.reader._index_requests(p)), strict=True):
+            plan.reader._take_indexes(plan, blobs)
+        for plan, blobs in zip(group, fetch(group, lambda p: p.reader._chunk_requests(p)), strict=True):
+            plan.reader._finish_frames(plan, blobs)
+    return [{n: plan.result[n] for n in plan.names} for plan in plans]
+
+
 class EpisodeReader:
     """Read access to one stored episode: attributes, arrays (cached handles), views and label sets.
 
@@ -400,11 +457,16 @@ class EpisodeReader:
         (store/shards.py); a shard's index is fetched once per reader. A full 640 x 480 frame-view (rgb, depth,
         segmentation) reads several times faster than through zarr (docs/benchmarks.md, "Store"). Any other
         layout, a chunk never written, and a chunk that fails its checksum or decode go through `read`, so
-        values and one-line errors are exactly its own."""
+        values and one-line errors are exactly its own. `read_frames_batch` reads for several readers (a
+        batch of samples) in one call."""
+        return read_frames_batch([(self, names, frames, out)])[0]
+
+    def _plan_frames(self, names: Sequence[str], frames: int | Sequence[int],
+                     out: dict[str, np.ndarray] | None) -> _FramePlan:
+        """Step 1 of a read_frames: which arrays take the fast path; the others are read (zarr) now."""
         single = isinstance(frames, int | np.integer)
         ts = [int(frames)] if single else [int(t) for t in frames]
-        result: dict[str, np.ndarray] = {}
-        fast: list[tuple[str, shards.FrameLayout]] = []
+        plan = _FramePlan(self, tuple(names), ts, single, out or {})
         for name in names:
             arr = self.array(name)
             if name not in self._layouts:
@@ -412,50 +474,42 @@ class EpisodeReader:
             layout = self._layouts[name]
             n = arr.shape[0] if arr.shape else 0
             if layout is None or not all(-n <= t < n for t in ts):
-                result[name] = self._read_slow(name, ts, single)
+                plan.result[name] = self._read_slow(name, ts, single)
             else:
-                fast.append((name, layout))
-        if fast:
-            result.update(self._read_fast(fast, ts, single, out or {}))
-        return {n: result[n] for n in names}
+                plan.fast.append((name, layout))
+                plan.frames[name] = [t % layout.shape[0] for t in ts]  # negative frames count from the end
+        return plan
 
-    def _read_slow(self, name: str, ts: list[int], single: bool) -> np.ndarray:
-        if single:
-            return self.read(name, ts[0])
-        return np.stack([self.read(name, t) for t in ts]) if ts else self.read(name, slice(0, 0))
-
-    def _read_fast(self, fast: list[tuple[str, shards.FrameLayout]], ts: list[int], single: bool,
-                   out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def _index_requests(self, plan: _FramePlan) -> list[tuple[str, Any]]:
+        """Step 2: the shard indexes this read needs that the reader does not hold: (key, byte request)."""
         from zarr.abc.store import RangeByteRequest, SuffixByteRequest
-        from zarr.core.buffer import default_buffer_prototype
-        from zarr.core.sync import sync
 
-        store, base = self._group.store_path.store, self._group.store_path.path
-        proto = default_buffer_prototype()
-        keep = bool(getattr(getattr(store, "session", None), "read_only", False))
-        frames = {name: [t % lay.shape[0] for t in ts] for name, lay in fast}  # negative frames count from the end
-        cached = self._shard_index
-        need = sorted({key for name, lay in fast for t in frames[name]
-                       if (key := (name, t // lay.frames_per_shard)) not in cached})
-        if need:
-            layouts = dict(fast)
-            requests = []
-            for name, shard in need:
-                lay = layouts[name]
-                where = SuffixByteRequest(lay.index_bytes) if lay.index_at_end else RangeByteRequest(0, lay.index_bytes)
-                requests.append((f"{base}/{name}/{lay.shard_key(shard)}", where))
-            try:
-                blobs = sync(store.get_partial_values(proto, requests))
-            except _DECODE_ERRORS:  # e.g. an absent shard: zarr reads each and says what is wrong
-                blobs = [None] * len(requests)
-            for key, blob in zip(need, blobs, strict=True):
-                index = None if blob is None else shards.parse_index(layouts[key[0]], blob.as_numpy_array())
-                if index is not None:
-                    self._shard_index[key] = index
-        result: dict[str, np.ndarray] = {}
-        slow: set[str] = set()
-        requests, targets = [], []
-        for name, lay in fast:
+        base = self._group.store_path.path
+        layouts = dict(plan.fast)
+        plan.need = sorted({key for name, lay in plan.fast for t in plan.frames[name]
+                            if (key := (name, t // lay.frames_per_shard)) not in self._shard_index})
+        requests = []
+        for name, shard in plan.need:
+            lay = layouts[name]
+            where = SuffixByteRequest(lay.index_bytes) if lay.index_at_end else RangeByteRequest(0, lay.index_bytes)
+            requests.append((f"{base}/{name}/{lay.shard_key(shard)}", where))
+        return requests
+
+    def _take_indexes(self, plan: _FramePlan, blobs: list) -> None:
+        layouts = dict(plan.fast)
+        for key, blob in zip(plan.need, blobs, strict=True):
+            index = None if blob is None else shards.parse_index(layouts[key[0]], blob.as_numpy_array())
+            if index is not None:
+                self._shard_index[key] = index
+
+    def _chunk_requests(self, plan: _FramePlan) -> list[tuple[str, Any]]:
+        """Step 3: the byte ranges of the frames' chunks (a close run of one shard's frames as one range), with
+        the output arrays they decode into (plan.targets)."""
+        from zarr.abc.store import RangeByteRequest
+
+        base, ts, out = self._group.store_path.path, plan.ts, plan.out
+        requests = []
+        for name, lay in plan.fast:
             frame_shape = (len(ts), *lay.shape[1:])
             dest = out.get(name)
             if dest is None:
@@ -463,17 +517,17 @@ class EpisodeReader:
             elif (dest.dtype != lay.dtype or dest.size != int(np.prod(frame_shape))
                   or not dest.flags.c_contiguous or not dest.flags.writeable):
                 raise ValueError(f"read_frames: out[{name!r}] must be a writeable C-contiguous {lay.dtype} array of "
-                                 f"shape {frame_shape[1:] if single else frame_shape}")
+                                 f"shape {frame_shape[1:] if plan.single else frame_shape}")
             ranges = []
-            for t in frames[name]:
+            for t in plan.frames[name]:
                 index = self._shard_index.get((name, t // lay.frames_per_shard))
                 ranges.append(None if index is None else shards.chunk_range(index, t % lay.frames_per_shard))
             if any(r is None for r in ranges):  # a shard or chunk never written (fill values), or a bad index
-                slow.add(name)
+                plan.slow.add(name)
                 continue
             view = dest.reshape(frame_shape)  # a view: dest is C-contiguous
             groups: dict[int, list[tuple[np.ndarray, int, int]]] = {}
-            for i, (t, (start, stop)) in enumerate(zip(frames[name], ranges, strict=True)):
+            for i, (t, (start, stop)) in enumerate(zip(plan.frames[name], ranges, strict=True)):
                 groups.setdefault(t // lay.frames_per_shard, []).append((view[i], start, stop))
             for shard, parts in groups.items():
                 key = f"{base}/{name}/{lay.shard_key(shard)}"
@@ -482,31 +536,37 @@ class EpisodeReader:
                     # Several frames of one shard that lie close together (a block of frames, as the label stage
                     # reads): one request for their span; icechunk costs ~0.2-0.4 ms a request here.
                     requests.append((key, RangeByteRequest(lo, hi)))
-                    targets.append((name, lay, [(d, a - lo, b - lo) for d, a, b in parts]))
+                    plan.targets.append((name, lay, [(d, a - lo, b - lo) for d, a, b in parts]))
                 else:
                     for d, a, b in parts:
                         requests.append((key, RangeByteRequest(a, b)))
-                        targets.append((name, lay, [(d, 0, b - a)]))
-            result[name] = dest if not single or out.get(name) is not None else dest[0]
-        try:
-            blobs = sync(store.get_partial_values(proto, requests)) if requests else []
-        except _DECODE_ERRORS:
-            blobs = [None] * len(requests)
-        for (name, lay, parts), blob in zip(targets, blobs, strict=True):
-            if name in slow:
+                        plan.targets.append((name, lay, [(d, 0, b - a)]))
+            plan.result[name] = dest if not plan.single or out.get(name) is not None else dest[0]
+        return requests
+
+    def _finish_frames(self, plan: _FramePlan, blobs: list) -> dict[str, np.ndarray]:
+        """Step 4: decode the fetched chunks; what did not check or decode is read through zarr."""
+        for (name, lay, parts), blob in zip(plan.targets, blobs, strict=True):
+            if name in plan.slow:
                 continue
             data = None if blob is None else blob.as_numpy_array()
             if data is None or not all(shards.decode_frame(lay, data[a:b], d) for d, a, b in parts):
-                slow.add(name)
-        for name in slow:
-            values = self._read_slow(name, ts, single)  # zarr reads it: its values (fill) or its error
-            if out.get(name) is not None:
-                out[name].reshape(values.shape)[...] = values
-                values = out[name]
-            result[name] = values
-        if not keep:
-            self._shard_index.clear()
-        return result
+                plan.slow.add(name)
+        for name in plan.slow:
+            values = self._read_slow(name, plan.ts, plan.single)  # zarr reads it: its values (fill) or its error
+            if plan.out.get(name) is not None:
+                plan.out[name].reshape(values.shape)[...] = values
+                values = plan.out[name]
+            plan.result[name] = values
+        store = self._group.store_path.store
+        if not getattr(getattr(store, "session", None), "read_only", False):
+            self._shard_index.clear()  # a writable session's shards may change: fetch the index again next time
+        return {n: plan.result[n] for n in plan.names}
+
+    def _read_slow(self, name: str, ts: list[int], single: bool) -> np.ndarray:
+        if single:
+            return self.read(name, ts[0])
+        return np.stack([self.read(name, t) for t in ts]) if ts else self.read(name, slice(0, 0))
 
     def has_array(self, name: str) -> bool:
         """Whether the episode has an array at `name`."""
