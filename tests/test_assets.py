@@ -385,8 +385,14 @@ def test_cli_generate_import_list(partnet_dir, tmp_path):
     result = runner.invoke(main, ["assets", "import", str(partnet_dir / "10211"), "--out", str(out), "--jobs", "2"])
     assert result.exit_code == 0, result.output
     assert [m["id"] for m in list_assets(out)] == ["laptop-pm10211", "safe-0007", "safe-0008"]
-    result = runner.invoke(main, ["assets", "list", str(out)], terminal_width=200)
+    result = runner.invoke(main, ["assets", "list", str(out)], env={"COLUMNS": "200"})
     assert result.exit_code == 0 and "safe-0008" in result.output and "door_hinge" in result.output
+    # An 80-column terminal: every category and id whole on its row (the other cells fold, none ends in '…').
+    result = runner.invoke(main, ["assets", "list", str(out)], env={"COLUMNS": "80"})
+    lines = result.output.splitlines()
+    assert result.exit_code == 0 and max(map(len, lines)) <= 80 and "…" not in result.output, result.output
+    for meta in list_assets(out):
+        assert any(f" {meta['category']} " in ln and f" {meta['id']} " in ln for ln in lines), (meta["id"], result.output)
     for verb in ("generate", "import", "list"):
         help_text = runner.invoke(main, ["assets", verb, "--help"]).output
         assert "Examples:" in help_text and "contactart assets " + verb in help_text

@@ -136,8 +136,13 @@ def list_cmd(root: Path) -> None:
     if not metas:
         click.echo(f"no assets (folders with meta.json) in {root}", err=True)
         return
-    table = Table("category", "id", "source", "parts", "joints", "collision", "p95 / max mm", "volume x",
-                  title=f"{len(metas)} assets in {root}")
+    # Narrower than the table (80 columns): category and id stay whole, the other cells fold onto more lines
+    # instead of ending in an ellipsis, so nothing a user would copy is cut.
+    table = Table(title=f"{len(metas)} assets in {root}")
+    for name, key in (("category", "category"), ("id", "id")):
+        table.add_column(name, no_wrap=True, min_width=max(len(name), *(len(str(m[key])) for m in metas)))
+    for name in ("source", "parts", "joints", "collision", "p95 / max mm", "volume x"):
+        table.add_column(name, overflow="fold")
     for meta in metas:
         parts = ", ".join(f"{p['link']}:{p['role']}" for p in meta["parts"])
         joints = ", ".join(
