@@ -105,33 +105,10 @@ class FrameViews(TorchDataset):
         self._ep = ep
         return {(v, k): ep.array(f"views/{v}/{k}") for v, _ in self.index for k in ("rgb", "depth", "segmentation")}
 
-    def __getitem__(self, i: int):
-        if self._arrays is None:
-            self._arrays = self._open()
-        v, t = self.index[i]
-        keys = ("rgb", "depth", "segmentation")
-        if self.reader == "frames":
-            names = [f"views/{v}/{k}" for k in keys]
-            if torch.utils.data.get_worker_info() is None:
-                got = self._ep.read_frames(names, t)
-                return {k: torch.from_numpy(a) for k, a in zip(keys, got.values(), strict=True)}
-            # In a worker: decode the three images into one buffer born in shared memory, so the sample crosses
-            # to the main process as one segment and no copy (torch would copy each tensor into its own).
-            arrays = [self._arrays[(v, k)] for k in keys]
-            sizes = [int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in arrays]
-            buf = torch.empty(0, dtype=torch.uint8)
-            buf = buf.new(buf._typed_storage()._new_shared(sum(sizes)))
-            flat, out, at = buf.numpy(), {}, 0
-            for name, a, n in zip(names, arrays, sizes, strict=True):
-                out[name] = flat[at:at + n].view(a.dtype).reshape(a.shape[1:])
-                at += n
-            self._ep.read_frames(names, t, out=out)
-            return {"packed": buf, "layout": [(k, str(a.dtype), a.shape[1:]) for k, a in zip(keys, arrays, strict=True)]}
-        return {k: torch.from_numpy(self._arrays[(v, k)][t]) for k in keys}
-
-    def __getitems__(self, indices: list[int]):
-        if self.reader != "batch":
-            return [self[i] for i in indices]
+    def _read(self, indices: list[int]):
+        """The samples at `indices` through `read_frames_batch` (one sample: what `read_frames` does). Here: a
+        list of samples. In a worker: the images of all of them decoded into one buffer born in shared memory, so
+        they cross to the main process as one segment and no copy (torch would copy each tensor into its own)."""
         if self._arrays is None:
             self._arrays = self._open()
         keys = ("rgb", "depth", "segmentation")
@@ -139,7 +116,6 @@ class FrameViews(TorchDataset):
         if torch.utils.data.get_worker_info() is None:
             return [{k: torch.from_numpy(a) for k, a in zip(keys, got.values(), strict=True)}
                     for got in read_frames_batch(reads)]
-        # In a worker: the batch decodes into one buffer born in shared memory (one segment a batch).
         arrays = [self._arrays[(self.index[indices[0]][0], k)] for k in keys]
         sizes = [int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in arrays]
         buf = torch.empty(0, dtype=torch.uint8)
@@ -154,6 +130,18 @@ class FrameViews(TorchDataset):
         read_frames_batch(withs)
         return {"packed": buf, "samples": len(indices),
                 "layout": [(k, str(a.dtype), a.shape[1:]) for k, a in zip(keys, arrays, strict=True)]}
+
+    def __getitem__(self, i: int):
+        if self.reader == "frames":
+            got = self._read([i])
+            return got[0] if isinstance(got, list) else got
+        if self._arrays is None:
+            self._arrays = self._open()
+        v, t = self.index[i]
+        return {k: torch.from_numpy(self._arrays[(v, k)][t]) for k in ("rgb", "depth", "segmentation")}
+
+    def __getitems__(self, indices: list[int]):
+        return self._read(indices) if self.reader == "batch" else [self[i] for i in indices]
 
 
 def unpack_sample(sample: dict | list) -> list[dict]:

@@ -58,20 +58,18 @@ def _open_box_mesh(lo=(-0.5, -0.5, 0.0), hi=(0.5, 0.5, 0.8), wall: float = WALL)
     return mesh
 
 
-def open_box_object(folder: Path) -> Path:
-    """A PartNet-Mobility-like folder: the body is an open-top box (floor and four walls in one mesh, which
-    SAPIEN would collide as one solid hull), the door a plate on its front on a vertical hinge."""
-    (folder / "textured_objs").mkdir(parents=True)
-    h = 0.8
-    _open_box_mesh(hi=(0.5, 0.5, h)).export(folder / "textured_objs" / "body.obj")
-    _slab([0.0, 0.0, 0.0], [WALL, 1.0, h]).export(folder / "textured_objs" / "door.obj")
+def _write_safe(folder: Path, name: str, body_visuals: list[str], body_collision: str, hinge_y: float) -> Path:
+    """mobility.urdf, semantics.txt and meta.json of a PartNet-like safe in `folder`, whose textured_objs/ holds
+    the body's meshes and door.obj: the body (link_1, fixed) with these visual meshes and one collision mesh, the
+    door (link_0) on a vertical hinge at (-0.55, hinge_y, 0)."""
     mesh = '<geometry><mesh filename="textured_objs/{}.obj"/></geometry>'
+    visuals = "\n".join(f'    <visual><origin xyz="0 0 0"/>{mesh.format(v)}</visual>' for v in body_visuals)
     (folder / "mobility.urdf").write_text(f"""<?xml version="1.0"?>
-<robot name="open_box">
+<robot name="{name}">
   <link name="base"/>
   <link name="link_1">
-    <visual><origin xyz="0 0 0"/>{mesh.format("body")}</visual>
-    <collision><origin xyz="0 0 0"/>{mesh.format("body")}</collision>
+{visuals}
+    <collision><origin xyz="0 0 0"/>{mesh.format(body_collision)}</collision>
   </link>
   <joint name="joint_1" type="fixed"><parent link="base"/><child link="link_1"/></joint>
   <link name="link_0">
@@ -79,7 +77,7 @@ def open_box_object(folder: Path) -> Path:
     <collision><origin xyz="0 0 0"/>{mesh.format("door")}</collision>
   </link>
   <joint name="joint_0" type="revolute">
-    <origin xyz="-0.55 -0.5 0"/><axis xyz="0 0 -1"/><parent link="link_1"/><child link="link_0"/>
+    <origin xyz="-0.55 {hinge_y:g} 0"/><axis xyz="0 0 -1"/><parent link="link_1"/><child link="link_0"/>
     <limit lower="0" upper="1.57"/>
   </joint>
 </robot>
@@ -87,6 +85,16 @@ def open_box_object(folder: Path) -> Path:
     (folder / "semantics.txt").write_text("link_0 hinge door\nlink_1 static body\n")
     (folder / "meta.json").write_text(json.dumps({"model_cat": "Safe"}))
     return folder
+
+
+def open_box_object(folder: Path) -> Path:
+    """A PartNet-Mobility-like folder: the body is an open-top box (floor and four walls in one mesh, which
+    SAPIEN would collide as one solid hull), the door a plate on its front on a vertical hinge."""
+    (folder / "textured_objs").mkdir(parents=True)
+    h = 0.8
+    _open_box_mesh(hi=(0.5, 0.5, h)).export(folder / "textured_objs" / "body.obj")
+    _slab([0.0, 0.0, 0.0], [WALL, 1.0, h]).export(folder / "textured_objs" / "door.obj")
+    return _write_safe(folder, "open_box", ["body"], "body", -0.5)
 
 
 @pytest.fixture(scope="module")
@@ -226,29 +234,7 @@ def _two_concave_object(folder: Path) -> Path:
                               _slab([-0.5, -0.3, 0.0], [-0.45, 0.3, 0.4])]).export(folder / "textured_objs" / "left.obj")
     _l_prism(0.2, 0.3).export(folder / "textured_objs" / "right.obj")
     _slab([0.0, 0.0, 0.0], [WALL, 0.6, 0.7]).export(folder / "textured_objs" / "door.obj")
-    mesh = '<geometry><mesh filename="textured_objs/{}.obj"/></geometry>'
-    (folder / "mobility.urdf").write_text(f"""<?xml version="1.0"?>
-<robot name="brackets">
-  <link name="base"/>
-  <link name="link_1">
-    <visual><origin xyz="0 0 0"/>{mesh.format("left")}</visual>
-    <visual><origin xyz="0 0 0"/>{mesh.format("right")}</visual>
-    <collision><origin xyz="0 0 0"/>{mesh.format("left")}</collision>
-  </link>
-  <joint name="joint_1" type="fixed"><parent link="base"/><child link="link_1"/></joint>
-  <link name="link_0">
-    <visual><origin xyz="0 0 0"/>{mesh.format("door")}</visual>
-    <collision><origin xyz="0 0 0"/>{mesh.format("door")}</collision>
-  </link>
-  <joint name="joint_0" type="revolute">
-    <origin xyz="-0.55 -0.3 0"/><axis xyz="0 0 -1"/><parent link="link_1"/><child link="link_0"/>
-    <limit lower="0" upper="1.57"/>
-  </joint>
-</robot>
-""")
-    (folder / "semantics.txt").write_text("link_0 hinge door\nlink_1 static body\n")
-    (folder / "meta.json").write_text(json.dumps({"model_cat": "Safe"}))
-    return folder
+    return _write_safe(folder, "brackets", ["left", "right"], "left", -0.3)
 
 
 def test_decompositions_side_by_side_give_the_same_asset(tmp_path, monkeypatch):

@@ -301,26 +301,31 @@ def default_jobs() -> int:
 
 
 def _decompose_all(meshes: list[tuple[trimesh.Trimesh, str, str]], tmp: Path, previous: Path, jobs: int,
-                   on_link=None) -> None:
+                   on_link=None) -> list[Path]:
     """CoACD's pieces of every (mesh, what, link) into tmp (`_decomposed`), `jobs` subprocesses at a time; each
     mesh's pieces are seeded and its own, so the order they finish in changes nothing. `on_link(done, total,
-    link)` after each."""
+    link)` after each. Returns each mesh's pieces folder (relative to the asset), in the order given."""
     from concurrent.futures import ThreadPoolExecutor, as_completed
 
+    keys = [cache_key(mesh.vertices, mesh.faces, COACD_PARAMS) for mesh, _, _ in meshes]
     todo: dict[str, tuple[trimesh.Trimesh, str, str]] = {}
-    for mesh, what, link in meshes:  # one run per distinct mesh: two visuals may be the same file
-        todo.setdefault(cache_key(mesh.vertices, mesh.faces, COACD_PARAMS), (mesh, what, link))
+    for key, item in zip(keys, meshes, strict=True):  # one run per distinct mesh: two visuals may be the same file
+        todo.setdefault(key, item)
     if not todo:
-        return
+        return []
+    rels: dict[str, Path] = {}
     pool = ThreadPoolExecutor(max_workers=max(1, min(jobs, len(todo))), thread_name_prefix="coacd")
     try:
-        futures = {pool.submit(_decomposed, mesh, tmp, previous, what): link for mesh, what, link in todo.values()}
+        futures = {pool.submit(_decomposed, mesh, tmp, previous, what): (key, link)
+                   for key, (mesh, what, link) in todo.items()}
         for done, future in enumerate(as_completed(futures), 1):
-            future.result()  # an AssetError of CoACD's, naming the mesh
+            key, link = futures[future]
+            rels[key] = future.result()  # or an AssetError of CoACD's, naming the mesh
             if on_link is not None:
-                on_link(done, len(todo), futures[future])
+                on_link(done, len(todo), link)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)  # after a failure, start no more runs
+    return [rels[key] for key in keys]
 
 
 def _decompose_links(robot: Robot, tmp: Path, previous: Path, on_link=None,
@@ -341,14 +346,14 @@ def _decompose_links(robot: Robot, tmp: Path, previous: Path, on_link=None,
             mesh = geom_mesh(geom, tmp)
             mesh.merge_vertices()
             plan.append((name, geom, mesh, hull_deviation(mesh), f"visual {k} of link {name} ({geom.filename})"))
-    _decompose_all([(mesh, what, name) for name, _, mesh, hull, what in plan if hull > HULL_TOLERANCE],
-                   tmp, previous, jobs, on_link)
+    rels = iter(_decompose_all([(mesh, what, name) for name, _, mesh, hull, what in plan if hull > HULL_TOLERANCE],
+                               tmp, previous, jobs, on_link))
     geoms: dict[str, list[Geom]] = {name: [] for name in names}
     volumes = {name: 0.0 for name in names}
-    for name, geom, mesh, hull, what in plan:
+    for name, geom, mesh, hull, _ in plan:
         keep = hull <= HULL_TOLERANCE
         if not keep:
-            rel = _decomposed(mesh, tmp, previous, what)  # computed above: found in tmp
+            rel = next(rels)  # this mesh's pieces, decomposed above
             files = sorted((tmp / rel).glob("piece_*.obj"))
             pieces = [load_mesh_file(f).convex_hull for f in files]
             _, dist, _ = trimesh.proximity.closest_point(mesh, surface_samples(pieces, 1000))

@@ -503,24 +503,13 @@ class FrameDataset(_StoreDataset):
     def __len__(self) -> int:
         return len(self.samples)
 
-    def _images(self, k: int, view: str, t: int) -> dict[str, np.ndarray]:
-        ep = self._episode(k)
-        # One call for the frame's images: byte-range reads without zarr's per-chunk machinery (store/shards.py).
-        got = ep.read_frames([f"views/{view}/{key}" for key in self.keys], t)
-        return {key: (img.astype(np.int64) if key == "segmentation" else img)
-                for key, img in zip(self.keys, got.values(), strict=True)}
-
     def __getitem__(self, idx: int) -> dict[str, Any]:
-        k, v, t = (int(x) for x in self.samples[idx])
-        s = self._frame(k, str(v), t)
-        s.update(self._images(k, str(v), t))
-        s.update(self._identity(k, str(v), t, idx))
-        return _to_tensors(s)
+        return self.__getitems__([idx])[0]
 
     def __getitems__(self, indices: Sequence[int]) -> list[dict[str, Any]]:
         """A batch's samples (the DataLoader calls this with a batch's indices), equal to `[self[i] for i in
-        indices]`, with the images of all of them read in one store call (`store.read_frames_batch`: ~0.2 ms
-        a byte range instead of ~0.4 when each sample asks for its three alone)."""
+        indices]`, with the images of all of them read in one store call (`store.read_frames_batch`: byte-range
+        reads without zarr's per-chunk machinery, store/shards.py)."""
         rows = [tuple(int(x) for x in self.samples[int(i)]) for i in indices]
         images = read_frames_batch([(self._episode(k), [f"views/{v}/{key}" for key in self.keys], t)
                                     for k, v, t in rows])

@@ -360,9 +360,10 @@ def read_frames_batch(reads: Sequence[tuple[EpisodeReader, Sequence[str], int | 
                                               dict[str, np.ndarray] | None]]) -> list[dict[str, np.ndarray]]:
     """`[reader.read_frames(names, frames, out) for reader, names, frames[, out] in reads]`, with the byte-range
     requests of all of them in one call per store (two while shard indexes are still to fetch), as a
-    FrameDataset batch reads. icechunk answers a batch of ranges at ~0.2 ms each against ~0.4 ms for three
-    (docs/benchmarks.md, "Store"). Values and errors are exactly read_frames's; readers may be of different
-    episodes of one dataset (one store) or of several."""
+    FrameDataset batch reads. The gain is small: icechunk's fetch costs per byte more than per request (batches
+    of 8 frame-views 2.81 ms a sample against 3.18 one at a time: docs/benchmarks.md, "Store"). Values and
+    errors are exactly read_frames's; readers may be of different episodes of one dataset (one store) or of
+    several."""
     from zarr.core.buffer import default_buffer_prototype
     from zarr.core.sync import sync
 
