@@ -22,6 +22,7 @@ import torch
 from torch.utils.data import DataLoader
 from torch.utils.data import Dataset as TorchDataset
 
+from contactart_data.loaders import shm
 from contactart_data.store import Dataset, read_frames_batch
 from contactart_data.store.synthetic import synthetic_episode
 
@@ -118,9 +119,13 @@ class FrameViews(TorchDataset):
                     for got in read_frames_batch(reads)]
         arrays = [self._arrays[(self.index[indices[0]][0], k)] for k in keys]
         sizes = [int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in arrays]
-        buf = torch.empty(0, dtype=torch.uint8)
-        buf = buf.new(buf._typed_storage()._new_shared(sum(sizes) * len(indices)))
-        flat, at, withs = buf.numpy(), 0, []
+        slot = shm.take(sum(sizes) * len(indices)) if self.reader == "slots" else None
+        if slot is not None:  # a reused shared-memory slot (loaders/shm.py), handed back by the consumer
+            buf = slot[1]
+        else:
+            buf = torch.empty(0, dtype=torch.uint8)
+            buf = buf.new(buf._typed_storage()._new_shared(sum(sizes) * len(indices))).numpy()
+        flat, at, withs = buf, 0, []
         for ep, names, t in reads:
             out = {}
             for name, a, n in zip(names, arrays, sizes, strict=True):
@@ -128,7 +133,7 @@ class FrameViews(TorchDataset):
                 at += n
             withs.append((ep, names, t, out))
         read_frames_batch(withs)
-        return {"packed": buf, "samples": len(indices),
+        return {"packed": torch.from_numpy(buf) if slot is None else slot[0], "samples": len(indices),
                 "layout": [(k, str(a.dtype), a.shape[1:]) for k, a in zip(keys, arrays, strict=True)]}
 
     def __getitem__(self, i: int):
@@ -141,23 +146,29 @@ class FrameViews(TorchDataset):
         return {k: torch.from_numpy(self._arrays[(v, k)][t]) for k in ("rgb", "depth", "segmentation")}
 
     def __getitems__(self, indices: list[int]):
-        return self._read(indices) if self.reader == "batch" else [self[i] for i in indices]
+        return self._read(indices) if self.reader in ("batch", "slots") else [self[i] for i in indices]
 
 
 def unpack_sample(sample: dict | list) -> list[dict]:
-    """The samples of a FrameViews worker's sample or batch, viewed out of its one shared buffer (no copy)."""
+    """The samples of a FrameViews worker's sample or batch, viewed out of its one shared buffer (no copy); from
+    a shared-memory slot, copied out and the slot handed back (as the loaders do)."""
     if isinstance(sample, list):
         return sample
     if "packed" not in sample:
         return [sample]
-    flat, samples, at = sample["packed"].numpy(), [], 0
+    ref = sample["packed"] if isinstance(sample["packed"], shm.SlotRef) else None
+    flat = shm.attach(ref) if ref is not None else sample["packed"].numpy()
+    samples, at = [], 0
     for _ in range(sample.get("samples", 1)):
         out = {}
         for k, dtype, shape in sample["layout"]:
             n = int(np.prod(shape)) * np.dtype(dtype).itemsize
-            out[k] = torch.from_numpy(flat[at:at + n].view(dtype).reshape(shape))
+            x = flat[at:at + n].view(dtype).reshape(shape)
+            out[k] = torch.from_numpy(x.copy() if ref is not None else x)
             at += n
         samples.append(out)
+    if ref is not None:
+        shm.release(ref)
     return samples
 
 
@@ -191,11 +202,14 @@ def read_rate(ds: FrameViews, workers: int, order: list[int], batch: int | None 
     it = iter(loader)
     for _ in range(min(workers * 2, len(loader) - 1)):  # exclude worker start-up (spawn + imports + store open)
         next(it)
-    t = time.perf_counter()
+    t = last = time.perf_counter()
     n = 0
     for sample in it:
         n += len(unpack_sample(sample))
-    return n / (time.perf_counter() - t)
+        last = time.perf_counter()
+    # up to the last sample: the iterator's end also shuts its workers down (0.1-0.5 s here, as much as the
+    # reads themselves on this store), which is no more a read than their start-up
+    return n / (last - t)
 
 
 def raw_chunk_rate(path: Path, ds: Dataset, episode: str, views: list[str], order: list[tuple[str, int]]) -> float:
@@ -322,6 +336,8 @@ def one_run(folder: Path, n_frames: int, n_views: int, seed: int) -> dict:
     reads.update({f"frames{w}": read_rate(fast, w, order * (1 if w == 0 else 2)) for w in (0, 1, 2)})
     batched = FrameViews(str(path), "ep0", view_ids, n_frames, reader="batch")
     reads.update({f"batch{w}": read_rate(batched, w, order * (1 if w == 0 else 2), batch=BATCH) for w in (0, 1, 2)})
+    slots = FrameViews(str(path), "ep0", view_ids, n_frames, reader="slots")
+    reads.update({f"slots{w}": read_rate(slots, w, order * 2, batch=BATCH) for w in (1, 2)})
     raw_order = [fv.index[i] for i in order]
     ceiling = raw_chunk_rate(path, ds, "ep0", view_ids, raw_order)
     flat_files, flat_read = unsharded_variant(folder, views, n_frames, raw_order)
@@ -339,6 +355,8 @@ def one_run(folder: Path, n_frames: int, n_views: int, seed: int) -> dict:
         "batch0": reads["batch0"],
         "batch1": reads["batch1"],
         "batch2": reads["batch2"],
+        "slots1": reads["slots1"],
+        "slots2": reads["slots2"],
         "ceiling": ceiling,
         "unsharded_files": flat_files,
         "unsharded_read0": flat_read,
@@ -392,6 +410,8 @@ def main() -> None:
         (f"batches of {BATCH}, 0 workers vs ceiling", med["batch0"], med["ceiling"]),
         (f"batches of {BATCH}, 1 worker vs ceiling", med["batch1"], med["ceiling"]),
         (f"batches of {BATCH}, 2 workers vs 2x ceiling", med["batch2"], 2 * med["ceiling"]),
+        (f"batches of {BATCH} in reused slots, 1 worker vs ceiling", med["slots1"], med["ceiling"]),
+        (f"batches of {BATCH} in reused slots, 2 workers vs 2x ceiling", med["slots2"], 2 * med["ceiling"]),
         ("read MB/s, 2 workers vs raw disk cold read",
          med["read2"] * W * H * 9 / 1e6, med["disk_read_MBps"]),
     ]

@@ -4,6 +4,7 @@ determinism across worker counts and start methods, transforms and errors."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -438,11 +439,12 @@ def test_read_arrays_equals_zarr(store):
         ep.read_arrays([names[0], "labels/nope/points"])
 
 
-def test_set_cache_serves_the_same_samples(store, tmp_path):
-    """`cache_dir`: the first pass writes one file per label set; a new dataset then reads every sample from
-    those files without opening the store, with identical values; a damaged or truncated file is a miss
-    (re-read from the store and rewritten), never wrong values."""
-    from contactart_data.loaders import setcache
+def test_set_cache_serves_the_same_samples(store, tmp_path, monkeypatch):
+    """`cache_dir`: the first pass writes one file per label set (its sample rows); a new dataset then reads
+    every sample from those files without opening the store, with identical values; a damaged or truncated
+    file is a miss (re-read from the store and rewritten), never wrong values; a change to the code that builds
+    the rows is a miss too (new files), never old rows."""
+    from contactart_data.loaders import datasets, setcache
 
     cache = tmp_path / "cache"
     plain = _pc(store, depth="stereo")
@@ -455,14 +457,83 @@ def test_set_cache_serves_the_same_samples(store, tmp_path):
     again = _pc(store, depth="stereo", cache_dir=cache)
     _same(ref, _batches(again, order))
     assert again._ds is None  # every set came from the cache
+    monkeypatch.setattr(datasets, "_rows_code_hash", lambda: "changed")
+    other = _pc(store, depth="stereo", cache_dir=cache)
+    _same(ref, _batches(other, order))
+    assert other._ds is not None and len(list(cache.rglob("*.caset"))) == 2 * len(sets)
+    monkeypatch.undo()
+    assert not again._cache[next(iter(again._cache))].flags.writeable  # rows view the file's mapping
+    del again, other  # (never edit a file in place under a live mapping: docs/loaders.md)
     flipped, cut = files[0], files[1]
     data = bytearray(flipped.read_bytes())
     data[-100] ^= 0xFF
     flipped.write_bytes(bytes(data))
     cut.write_bytes(cut.read_bytes()[:-8])
-    names = again._set_arrays
+    names = ("rows",)
     assert setcache.read_set(flipped, names) is None and setcache.read_set(cut, names) is None
+    (cache / "empty.caset").touch()
+    assert setcache.read_set(cache / "empty.caset", names) is None
     third = _pc(store, depth="stereo", cache_dir=cache)
     _same(ref, _batches(third, order))
     assert third._ds is not None  # the two damaged sets were read from the store ...
     assert setcache.read_set(flipped, names) is not None and setcache.read_set(cut, names) is not None  # ... and rewritten
+
+
+def test_worker_batches_reuse_shared_memory_slots(store):
+    """With workers, a batch crosses as a shared-memory slot that the main process hands back: the batches
+    equal those of 0 workers, a pass of many batches uses a few slots per worker (reused, not one per batch),
+    nothing is left in /dev/shm afterwards, and a batch dropped unread still frees its slot."""
+    from contactart_data.loaders import shm
+
+    if not shm.available():
+        pytest.skip("no writable /dev/shm on this machine")
+    ds = _pc(store, depth="stereo")
+    order = np.random.default_rng(1).permutation(len(ds)).tolist()
+    zero = _drain(ds.dataloader(batch_size=4, sampler=order, num_workers=0))
+    before = set(shm._attached)
+    loader = ds.dataloader(batch_size=4, sampler=order, num_workers=2, persistent_workers=True)
+    two = _drain(loader)
+    _same(zero, two)
+    used = set(shm._attached) - before
+    # In flight at once, per worker: its prefetch_factor (2) batches and the one being copied out.
+    assert len(zero) >= 20 and 2 <= len(used) <= 2 * 3, (len(zero), len(used))
+    assert all(s.header[0] == shm.FREE for n, s in shm._attached.items() if n in used)  # all handed back
+    it = iter(loader)  # a second pass on the same workers
+    _same(zero[:1], [next(it)])
+    del it  # the loader's next pass drops the batches in flight unread ...
+    _same(zero, _drain(loader))  # ... and their slots came back
+    used = set(shm._attached) - before
+    assert len(used) <= 2 * 3 and all(shm._attached[n].header[0] == shm.FREE for n in used)
+    del loader
+    pids = {shm._attached[n].pid for n in used}
+    assert not [f for f in os.listdir(shm.SHM_DIR) if any(f.startswith(f"contactart-shm-{p}-") for p in pids)]
+
+
+def test_shared_memory_slot_protocol(monkeypatch):
+    """The slot protocol of loaders/shm.py in one process: a taken slot is attached by its ref and unlinked
+    then; released, it is taken again (the same segment, the next generation); a stale ref is refused; a full
+    pool returns None (the caller sends a fresh buffer)."""
+    from contactart_data.loaders import shm
+
+    if not shm.available():
+        pytest.skip("no writable /dev/shm on this machine")
+    monkeypatch.setattr(shm, "_own", [])
+    ref, view = shm.take(1000)
+    view[:] = np.arange(1000) % 251
+    got = shm.attach(ref)
+    assert np.array_equal(got, np.arange(1000) % 251) and not os.path.exists(os.path.join(shm.SHM_DIR, ref.name))
+    shm.release(ref)
+    ref2, _ = shm.take(900)
+    assert ref2.name == ref.name and ref2.generation == ref.generation + 1
+    with pytest.raises(RuntimeError, match="reused before its batch was read"):
+        shm.attach(ref)
+    shm.attach(ref2)
+    refs = [shm.take(10)[0] for _ in range(shm.MAX_SLOTS - 1)]  # ref2 is still taken: the pool is now full
+    assert len({r.name for r in refs} | {ref2.name}) == shm.MAX_SLOTS and shm.take(10) is None
+    for r in refs:
+        shm.attach(r)
+        shm.release(r)
+    shm.release(ref2)
+    assert shm.take(10) is not None
+    for s in shm._own:
+        shm._attached.pop(s.name, None)

@@ -99,6 +99,31 @@ def test_overfits_8_samples(store):
     assert min(losses[-5:]) < losses[0] / 10, (losses[0], losses[-5:])
 
 
+def test_batched_rotate_up_equals_the_loaders_per_sample(store):
+    """`Samples.batch(rotate_up=...)` turns a whole batch at once (`turn_about_up`): every key equals the
+    loaders' `RotateUp` applied to each sample alone with the same generator (to float32 rounding), and the
+    same seed gives the same batch bit for bit."""
+    import numpy as np
+
+    from contactart_data.conventions.seeds import stable_rng
+    from contactart_data.loaders import RotateUp
+
+    s = load_samples(str(store), "laptop", "train", version="v1", points=POINTS)
+    idx = torch.linspace(0, len(s) - 1, 12).round().long()  # frames of several episodes
+    got = s.batch(idx, rotate_up=np.pi, seed=(7, 3))
+    plain = s.batch(idx)
+    assert not torch.allclose(got["points"], plain["points"])  # it did turn
+    for i in range(len(idx)):
+        one = {k: v[i].numpy().copy() for k, v in plain.items()}
+        one["_hand_model"] = s.dataset["hand_model"]
+        want = RotateUp(np.pi)(one, stable_rng(7, 3, i))
+        for k, v in got.items():
+            assert v[i].shape == want[k].shape and v.dtype == plain[k].dtype, k
+            assert np.allclose(v[i].numpy(), want[k], atol=2e-6, rtol=1e-6), k
+    again = s.batch(idx, rotate_up=np.pi, seed=(7, 3))
+    assert all(torch.equal(got[k], again[k]) for k in got)
+
+
 def _load(store: Path):
     from contactart_data.model.config import config_from_dict
 

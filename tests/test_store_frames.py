@@ -218,3 +218,36 @@ def test_frame_dataset_batch_equals_its_samples(small_dataset, monkeypatch):
                 assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
             else:
                 assert a[key] == b[key], key
+
+
+def _frames_of(samples):
+    return [s["frame"] for s in samples]
+
+
+def test_frame_dataset_workers_decode_into_reused_slots(small_dataset):
+    """With DataLoader workers, a FrameDataset batch's images are decoded straight into a shared-memory slot
+    (loaders/shm.py) beside its other keys: the batches equal 0 workers' key by key (segmentation int64, the
+    same key order), the workers reuse a few slots for many batches, and a custom collate_fn still gets the
+    list of samples."""
+    import torch
+
+    from contactart_data.loaders import FrameDataset, shm
+
+    if not shm.available():
+        pytest.skip("no writable /dev/shm on this machine")
+    fd = FrameDataset(small_dataset, split="all", keys=("rgb", "depth", "segmentation"), points=256)
+    order = np.random.default_rng(0).permutation(len(fd)).tolist() * 2
+    zero = list(fd.dataloader(batch_size=3, sampler=order, num_workers=0))
+    before = set(shm._attached)
+    two = list(fd.dataloader(batch_size=3, sampler=order, num_workers=2))
+    used = set(shm._attached) - before
+    assert len(two) == len(zero) >= 12 and 2 <= len(used) <= 6, (len(two), len(used))
+    for a, b in zip(two, zero, strict=True):
+        assert list(a) == list(b)
+        for key in b:
+            if isinstance(b[key], torch.Tensor):
+                assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
+            else:
+                assert a[key] == b[key], key
+    custom = list(fd.dataloader(batch_size=3, sampler=order[:6], num_workers=1, collate_fn=_frames_of))
+    assert [int(f) for b in custom for f in b] == [int(f) for b in zero[:2] for f in b["frame"]]

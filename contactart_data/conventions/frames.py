@@ -76,11 +76,15 @@ def matrix_to_rpy(rot) -> np.ndarray:
     return np.array([roll, pitch, yaw])
 
 
-def axis_angle_to_matrix(axis, angle: float) -> np.ndarray:
-    """Rotation by `angle` radians about unit `axis` (Rodrigues)."""
+def axis_angle_to_matrix(axis, angle) -> np.ndarray:
+    """Rotation by `angle` radians about `axis` (normalised here), Rodrigues' formula: axis [3] and a scalar
+    angle give [3, 3]; axes [..., 3] and angles [...] give [..., 3, 3]."""
     axis = np.asarray(axis, dtype=np.float64)
-    axis = axis / np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
+    zero = np.zeros_like(x)
+    k = np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1), np.stack([-y, x, zero], -1)], -2)
+    angle = np.asarray(angle, dtype=np.float64)[..., None, None]
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
 
 

@@ -16,7 +16,7 @@ import torch
 from contactart_data.conventions.slots import SEG_FIRST_PART, seg_to_slot, slot_names
 from contactart_data.conventions.splits import SPLITS
 from contactart_data.errors import ContactArtError
-from contactart_data.loaders import setcache
+from contactart_data.loaders import setcache, shm
 from contactart_data.loaders.index import (
     JOINT_NONE,
     StoreIndex,
@@ -43,6 +43,21 @@ PER_PART = {"part_rot": 2, "part_rot6d": 1, "part_trans": 1, "part_scale": 0, "p
             "joint_pivot": 1, "joint_state": 0, "joint_limits": 1}
 PER_JOINT = ("qpos", "joint_valid")
 OPEN_TIMEOUT_S = 30.0
+# The modules whose code decides a sample row's values: a set-cache file is keyed by their bytes, so a change to
+# any of them reads the sets from the store again instead of serving rows the new code would not build.
+_ROWS_CODE = ("loaders/datasets.py", "loaders/targets.py", "loaders/index.py", "conventions/slots.py",
+              "conventions/nocs.py", "conventions/categories.py")
+
+
+@functools.lru_cache(maxsize=1)
+def _rows_code_hash() -> str:
+    import hashlib
+
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.blake2b(digest_size=8)
+    for rel in _ROWS_CODE:
+        h.update((root / rel).read_bytes())
+    return h.hexdigest()
 
 
 def _open_store(path, snapshot_id: str):
@@ -163,21 +178,17 @@ class _StoreDataset(torch.utils.data.Dataset):
         self.epoch = int(epoch)
 
     def _read_set(self, k: int, view: str) -> dict[str, np.ndarray]:
-        """The stored arrays of one label set: from the set cache on disk when `cache_dir` holds it, else from
-        the store in one request (written to the cache then)."""
+        """The stored arrays of one label set, from the store in one request."""
         name = self.index.label_sets[(k, view)]
-        cached = None
-        if self.cache_dir is not None:
-            cached = setcache.set_path(self.cache_dir, self.snapshot_id, self.index.episodes[k].episode_id, name,
-                                       self._set_arrays)
-            arrays = setcache.read_set(cached, self._set_arrays)
-            if arrays is not None:
-                return arrays
         read = self._episode(k).read_arrays([f"labels/{name}/{a}" for a in self._set_arrays])
-        arrays = {a: read[f"labels/{name}/{a}"] for a in self._set_arrays}
-        if cached is not None:
-            setcache.write_set(cached, arrays)
-        return arrays
+        return {a: read[f"labels/{name}/{a}"] for a in self._set_arrays}
+
+    def _cache_file(self, k: int, view: str) -> Path:
+        """The set cache's file of one label set in this dataset's row layout (loaders/setcache.py)."""
+        tag = (*self._set_arrays, f"points={self._with_points}", f"P={max(self.max_parts.values())}",
+               f"J={max(self.max_joints.values())}", f"code={_rows_code_hash()}")
+        return setcache.set_path(self.cache_dir, self.snapshot_id, self.index.episodes[k].episode_id,
+                                 self.index.label_sets[(k, view)], tag)
 
     _set_arrays: tuple[str, ...] = PC_ARRAYS
     _with_points = True  # whether samples carry the point cloud (PointCloudDataset) or only its GT
@@ -191,11 +202,25 @@ class _StoreDataset(torch.utils.data.Dataset):
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        framed = _set_keys(self.index.episodes[k], view, self._read_set(k, view), self.max_parts,
-                           self.max_joints, self._with_points)
-        if self._layout is None:
-            self._layout = _row_layout(framed, max(self.max_parts.values()), max(self.max_joints.values()))
-        rows = _pack_rows(framed, self._layout)
+        rows = None
+        if self.cache_dir is not None:
+            cached = self._cache_file(k, view)
+            got = setcache.read_set(cached, ("rows",), with_meta=True)
+            if got is not None:
+                layout = [(key_, np.dtype(dt), tuple(shape), at, n) for key_, dt, shape, at, n in got[1]]
+                if self._layout is None:
+                    self._layout = layout
+                if layout == self._layout:  # else a miss: read and rewrite
+                    rows = got[0]["rows"]
+        if rows is None:
+            framed = _set_keys(self.index.episodes[k], view, self._read_set(k, view), self.max_parts,
+                               self.max_joints, self._with_points)
+            if self._layout is None:
+                self._layout = _row_layout(framed, max(self.max_parts.values()), max(self.max_joints.values()))
+            rows = _pack_rows(framed, self._layout)
+            if self.cache_dir is not None:
+                setcache.write_set(self._cache_file(k, view), {"rows": rows},
+                                   [[key_, dt.str, list(shape), at, n] for key_, dt, shape, at, n in self._layout])
         self._cache[key] = rows
         while len(self._cache) > self.cache_sets:
             self._cache.popitem(last=False)
@@ -371,15 +396,9 @@ class PointCloudDataset(_StoreDataset):
             groups.setdefault((k, v), []).append(pos)
         sets = {kv: self._set_rows(kv[0], str(kv[1])) for kv in groups}  # builds self._layout on first use
         width = sets[next(iter(sets))].shape[1]
-        if torch.utils.data.get_worker_info() is not None:  # born in shared memory: sending it copies nothing
-            rows = torch.empty(0, dtype=torch.uint8)
-            rows = rows.new(rows._typed_storage()._new_shared(max(1, len(idx) * width)))[:len(idx) * width]
-            rows = rows.view(len(idx), width)
-        else:
-            rows = torch.empty((len(idx), width), dtype=torch.uint8)
-        dest = rows.numpy()
-        for (k, v), pos in groups.items():
-            dest[pos] = sets[(k, v)][sample_rows[pos, 2]]
+        # The rows are gathered when first needed: into plain memory here, or in a DataLoader worker by
+        # `collate_packed` into a shared-memory slot the main process hands back (loaders/shm.py).
+        sources = [(sets[kv], sample_rows[pos, 2], np.asarray(pos)) for kv, pos in groups.items()]
         episodes = [self.index.episodes[k] for k in sample_rows[:, 0].tolist()]
         # numpy, not tensors: a worker sends each tensor through its own shared-memory segment (~0.5 ms each)
         extra: dict[str, Any] = {
@@ -389,7 +408,7 @@ class PointCloudDataset(_StoreDataset):
             "view": sample_rows[:, 1].copy(), "index": idx.copy()}
         P = max(self.max_parts[e.category] for e in episodes)
         J = max(self.max_joints[e.category] for e in episodes)
-        return SampleBatch(rows, self._layout, P, J, extra)
+        return SampleBatch(None, self._layout, P, J, extra, shape=(len(idx), width), sources=sources)
 
 
 def _row_layout(framed: dict[str, np.ndarray], P: int, J: int) -> list[tuple[str, np.dtype, tuple[int, ...], int, int]]:
@@ -430,39 +449,96 @@ def _crop(x, key: str, P: int, J: int):
     return x
 
 
-def _rows_to_batch(rows: torch.Tensor, layout: list, P: int, J: int, extra: dict[str, Any]) -> dict[str, Any]:
+def _rows_to_batch(rows: np.ndarray, layout: list, P: int, J: int, extra: dict[str, Any]) -> dict[str, Any]:
     """A collated batch from its rows [B, row bytes]: each key viewed out of the rows, cropped to the batch's
-    largest P and J, and copied contiguous; then the identity keys."""
+    largest P and J, and copied (always: the rows may be a shared-memory slot that is handed back next); then
+    the identity keys."""
     B = rows.shape[0]
-    flat = rows.numpy()
     out: dict[str, Any] = {}
     for key, dtype, shape, at, nbytes in layout:
         # numpy copies single-threaded: torch's copy of these strided views runs OpenMP threads, which spin
         # against the workers on a small machine (main-process CPU 1.9 s instead of 0.3 s a pass here)
-        x = flat[:, at:at + nbytes].view(dtype).reshape(B, *shape)
-        out[key] = torch.from_numpy(np.ascontiguousarray(_crop(x, key, P, J)))
+        x = rows[:, at:at + nbytes].view(dtype).reshape(B, *shape)
+        out[key] = torch.from_numpy(np.array(_crop(x, key, P, J), order="C"))
     for key in ("category", "category_name", "instance_id", "episode_id", "frame", "view", "index"):
         out[key] = torch.from_numpy(extra[key]) if isinstance(extra[key], np.ndarray) else extra[key]
     return out
 
 
 class SampleBatch(Sequence):
-    """What `PointCloudDataset.__getitems__` returns: a batch as its rows (`_rows_to_batch` makes the dict that
-    `collate` returns, `.collated`), which still reads as the list of samples a custom `collate_fn` expects."""
+    """What `PointCloudDataset.__getitems__` returns: a batch as its rows [B, row bytes] (`_rows_to_batch`
+    makes the dict that `collate` returns, `.collated`), which still reads as the list of samples a custom
+    `collate_fn` expects.
 
-    def __init__(self, rows: torch.Tensor, layout: list, P: int, J: int, extra: dict[str, Any]):
-        self.rows, self.layout, self.P, self.J, self.extra = rows, layout, P, J, extra
+    The rows are gathered from the sets' row matrices (`sources`) when first needed. In a DataLoader worker
+    `collate_packed` gathers them into a shared-memory slot (loaders/shm.py) and the batch crosses to the main
+    process as the slot's name; there `.collated` copies the keys out and hands the slot back."""
+
+    def __init__(self, rows: np.ndarray | None, layout: list, P: int, J: int, extra: dict[str, Any], *,
+                 shape: tuple[int, int] | None = None, sources: list | None = None, slot: shm.SlotRef | None = None):
+        self._rows, self.layout, self.P, self.J, self.extra = rows, layout, P, J, extra
+        self.shape = tuple(rows.shape) if rows is not None else shape
+        self._sources, self._slot = sources, slot  # slot: set in the receiving process, released there
         self._collated: dict[str, Any] | None = None
+
+    def _gather(self, dest: np.ndarray) -> np.ndarray:
+        for set_rows, frames, pos in self._sources:
+            dest[pos] = set_rows[frames]
+        self._sources = None
+        return dest
+
+    @property
+    def rows(self) -> np.ndarray:
+        """The batch's rows [B, row bytes] (uint8)."""
+        if self._rows is None:
+            if self._sources is None:
+                raise RuntimeError("this batch's rows were handed back to its worker once it was collated")
+            self._rows = self._gather(np.empty(self.shape, dtype=np.uint8))
+        return self._rows
+
+    def to_shared(self) -> None:
+        """In a worker, before the batch is sent: gather the rows into a shared-memory slot (or, with none to
+        have, a fresh torch shared-memory buffer), so that they cross without being pickled."""
+        if self._rows is not None:
+            return
+        got = shm.take(self.shape[0] * self.shape[1])
+        if got is not None:
+            ref, view = got
+            self._gather(view.reshape(self.shape))
+            self._slot_out = ref
+            return
+        t = torch.empty(0, dtype=torch.uint8)
+        t = t.new(t._typed_storage()._new_shared(max(1, self.shape[0] * self.shape[1])))
+        self._shared = t[:self.shape[0] * self.shape[1]].view(self.shape)
+        self._gather(self._shared.numpy())
+
+    def __reduce__(self):
+        ref = getattr(self, "_slot_out", None)
+        if ref is not None:
+            return (_batch_from_slot, (ref, self.shape, self.layout, self.P, self.J, self.extra))
+        shared = getattr(self, "_shared", None)
+        if shared is None:
+            shared = torch.from_numpy(self.rows)
+        return (_batch_from_tensor, (shared, self.layout, self.P, self.J, self.extra))
 
     @property
     def collated(self) -> dict[str, Any]:
-        """The collated batch (built on first access)."""
+        """The collated batch (built on first access; a shared-memory slot is handed back then)."""
         if self._collated is None:
             self._collated = _rows_to_batch(self.rows, self.layout, self.P, self.J, self.extra)
+            self._hand_back()
         return self._collated
 
+    def _hand_back(self) -> None:
+        if self._slot is not None:
+            self._rows, ref, self._slot = None, self._slot, None
+            shm.release(ref)
+
+    def __del__(self) -> None:
+        self._hand_back()  # a batch dropped unread still frees its slot
+
     def __len__(self) -> int:
-        return self.rows.shape[0]
+        return self.shape[0]
 
     def pin_memory(self) -> dict[str, Any]:
         """For DataLoader(pin_memory=True): the collated batch, pinned."""
@@ -474,6 +550,15 @@ class SampleBatch(Sequence):
         if not -len(self) <= i < len(self):
             raise IndexError(i)
         return {k: v[i] for k, v in self.collated.items()}
+
+
+def _batch_from_slot(ref: shm.SlotRef, shape: tuple[int, int], layout: list, P: int, J: int,
+                     extra: dict[str, Any]) -> SampleBatch:
+    return SampleBatch(shm.attach(ref).reshape(shape), layout, P, J, extra, slot=ref)
+
+
+def _batch_from_tensor(rows: torch.Tensor, layout: list, P: int, J: int, extra: dict[str, Any]) -> SampleBatch:
+    return SampleBatch(rows.numpy(), layout, P, J, extra)
 
 
 class FrameDataset(_StoreDataset):
@@ -506,11 +591,17 @@ class FrameDataset(_StoreDataset):
     def __getitem__(self, idx: int) -> dict[str, Any]:
         return self.__getitems__([idx])[0]
 
-    def __getitems__(self, indices: Sequence[int]) -> list[dict[str, Any]]:
+    def __getitems__(self, indices: Sequence[int]) -> list[dict[str, Any]] | _FrameBatch:
         """A batch's samples (the DataLoader calls this with a batch's indices), equal to `[self[i] for i in
         indices]`, with the images of all of them read in one store call (`store.read_frames_batch`: byte-range
-        reads without zarr's per-chunk machinery, store/shards.py)."""
+        reads without zarr's per-chunk machinery, store/shards.py). In a DataLoader worker, a `_FrameBatch`:
+        the same samples, read when first needed, or by `collate_packed` straight into a shared-memory slot."""
         rows = [tuple(int(x) for x in self.samples[int(i)]) for i in indices]
+        if torch.utils.data.get_worker_info() is not None:
+            return _FrameBatch(self, [int(i) for i in indices], rows)
+        return self._samples([int(i) for i in indices], rows)
+
+    def _samples(self, indices: list[int], rows: list[tuple[int, int, int]]) -> list[dict[str, Any]]:
         images = read_frames_batch([(self._episode(k), [f"views/{v}/{key}" for key in self.keys], t)
                                     for k, v, t in rows])
         batch = []
@@ -518,9 +609,85 @@ class FrameDataset(_StoreDataset):
             s = self._frame(k, str(v), t)
             s.update({key: (img.astype(np.int64) if key == "segmentation" else img)
                       for key, img in zip(self.keys, got.values(), strict=True)})
-            s.update(self._identity(k, str(v), t, int(i)))
+            s.update(self._identity(k, str(v), t, i))
             batch.append(_to_tensors(s))
         return batch
+
+
+class _FrameBatch(Sequence):
+    """A FrameDataset batch in a DataLoader worker: reads as the list of samples (read when first needed), and
+    `pack` decodes its images straight into a shared-memory slot (loaders/shm.py) beside the batch's other
+    keys, so a frame-view's 2.8 MB are written once in the worker instead of decoded, stacked and packed."""
+
+    def __init__(self, ds: FrameDataset, indices: list[int], rows: list[tuple[int, int, int]]):
+        self.ds, self.indices, self.rows = ds, indices, rows
+        self._list: list[dict[str, Any]] | None = None
+
+    def _samples(self) -> list[dict[str, Any]]:
+        if self._list is None:
+            self._list = self.ds._samples(self.indices, self.rows)
+        return self._list
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:  # type: ignore[override]
+        return self._samples()[i]
+
+    def pack(self) -> PackedBatch | None:
+        """The collated batch in one shared-memory slot, images decoded in place (segmentation widened to
+        int64 as the samples have it); None when no slot can be had or the views' image shapes differ."""
+        ds = self.ds
+        names = {key: [f"views/{v}/{key}" for _, v, _ in self.rows] for key in ds.keys}
+        shapes = {}
+        for key in ds.keys:
+            arrs = [ds._episode(k).array(n) for (k, _, _), n in zip(self.rows, names[key], strict=True)]
+            if len({(a.shape[1:], a.dtype) for a in arrs}) != 1:
+                return None
+            shapes[key] = (arrs[0].shape[1:], np.dtype(np.int64) if key == "segmentation" else arrs[0].dtype,
+                           arrs[0].dtype)
+        head, ident = [], []
+        for i, (k, v, t) in zip(self.indices, self.rows, strict=True):
+            head.append(_to_tensors(ds._frame(k, str(v), t)))
+            ident.append(_to_tensors(ds._identity(k, str(v), t, i)))
+        head_c, ident_c = collate(head), collate(ident)
+        B = len(self.rows)
+        tensors = {k: v.contiguous() for k, v in (*head_c.items(), *ident_c.items()) if isinstance(v, torch.Tensor)}
+        layout, offset, image_at = [], 0, {}
+        for k, v in tensors.items():
+            layout.append((k, v.dtype, tuple(v.shape), offset))
+            offset += -(-v.numel() * v.element_size() // 8) * 8
+        for key, (shape, out_dtype, _) in shapes.items():
+            n = int(np.prod(shape, dtype=np.int64)) * out_dtype.itemsize
+            image_at[key] = (offset, n)
+            layout.append((key, torch.from_numpy(np.empty(0, out_dtype)).dtype, (B, *shape), offset))
+            offset += -(-n * B // 8) * 8
+        got = shm.take(offset)
+        if got is None:
+            return None
+        ref, buffer = got
+        for (_, _, _, at), v in zip(layout[:len(tensors)], tensors.values(), strict=True):
+            n = v.numel() * v.element_size()
+            if n:
+                buffer[at:at + n] = v.reshape(-1).view(torch.uint8).numpy()
+        reads = []
+        for b, (k, _, t) in enumerate(self.rows):
+            out = {}
+            for key, (shape, out_dtype, stored) in shapes.items():
+                at, n = image_at[key]
+                if out_dtype == stored:
+                    out[names[key][b]] = buffer[at + b * n:at + (b + 1) * n].view(stored).reshape(shape)
+            reads.append((ds._episode(k), [names[key][b] for key in ds.keys], t, out))
+        for b, got_b in enumerate(read_frames_batch(reads)):
+            for key, (shape, out_dtype, stored) in shapes.items():
+                if out_dtype != stored:  # segmentation: int16 in the store, int64 in the sample
+                    at, n = image_at[key]
+                    buffer[at + b * n:at + (b + 1) * n].view(out_dtype).reshape(shape)[...] = got_b[names[key][b]]
+        other = {k: v for d in (head_c, ident_c) for k, v in d.items() if k not in tensors}
+        order = [*head_c, *ds.keys, *ident_c]
+        packed = PackedBatch(buffer, layout, other, order)
+        packed._slot_out = ref
+        return packed
 
 
 class SequenceDataset(PointCloudDataset):
@@ -562,7 +729,7 @@ class SequenceDataset(PointCloudDataset):
         return _to_tensors(s)
 
 
-def collate(batch: list[dict[str, Any]] | SampleBatch) -> dict[str, Any]:
+def collate(batch: Sequence[dict[str, Any]] | SampleBatch) -> dict[str, Any]:
     """Stack samples of mixed categories: per-part keys padded to the batch's largest P (part_valid False),
     per-joint keys to its largest J (joint_valid False); strings become lists. A `SampleBatch` is already
     collated."""
@@ -590,11 +757,15 @@ def collate(batch: list[dict[str, Any]] | SampleBatch) -> dict[str, Any]:
 
 
 class PackedBatch:
-    """A collated batch as one uint8 buffer plus its layout, so that a worker sends one tensor per batch."""
+    """A collated batch as one uint8 buffer plus its layout, so that a worker sends one buffer per batch: a
+    shared-memory slot that the receiving process hands back after `unpack` (loaders/shm.py), or, with none
+    to have, a torch buffer."""
 
-    def __init__(self, buffer: torch.Tensor, layout: list[tuple[str, torch.dtype, tuple[int, ...], int]],
-                 other: dict[str, Any], order: list[str]):
+    def __init__(self, buffer: np.ndarray, layout: list[tuple[str, torch.dtype, tuple[int, ...], int]],
+                 other: dict[str, Any], order: list[str], slot: shm.SlotRef | None = None):
         self.buffer, self.layout, self.other, self.order = buffer, layout, other, order
+        self._slot = slot  # set in the receiving process, released there
+        self._slot_out: shm.SlotRef | None = None  # set in the sending worker
 
     @classmethod
     def pack(cls, batch: dict[str, Any]) -> PackedBatch:
@@ -604,23 +775,40 @@ class PackedBatch:
         for k, v in tensors.items():
             layout.append((k, v.dtype, tuple(v.shape), offset))
             offset += -(-v.numel() * v.element_size() // 8) * 8
-        buffer = torch.empty(offset, dtype=torch.uint8)
+        got = shm.take(offset) if torch.utils.data.get_worker_info() is not None else None
+        buffer = got[1] if got is not None else np.empty(offset, dtype=np.uint8)
         for (_, _, _, at), v in zip(layout, tensors.values(), strict=True):
             n = v.numel() * v.element_size()
             if n:
-                buffer[at:at + n] = v.reshape(-1).view(torch.uint8)
-        return cls(buffer, layout, {k: v for k, v in batch.items() if k not in tensors}, list(batch))
+                buffer[at:at + n] = v.reshape(-1).view(torch.uint8).numpy()
+        packed = cls(buffer, layout, {k: v for k, v in batch.items() if k not in tensors}, list(batch))
+        packed._slot_out = got[0] if got is not None else None
+        return packed
+
+    def __reduce__(self):
+        if self._slot_out is not None:
+            return (_packed_from_slot, (self._slot_out, self.layout, self.other, self.order))
+        return (_packed_from_tensor, (torch.from_numpy(self.buffer), self.layout, self.other, self.order))
 
     def unpack(self) -> dict[str, Any]:
         """The batch again, each tensor its own copy (views of one buffer as different dtypes could not be
-        saved with torch.save); copied by numpy, single-threaded (see `_rows_to_batch`)."""
+        saved with torch.save); copied by numpy, single-threaded (see `_rows_to_batch`). Hands the slot back."""
         out = dict(self.other)
-        flat = self.buffer.numpy()
+        flat = self.buffer
         for k, dtype, shape, at in self.layout:
             np_dtype = torch.empty((), dtype=dtype).numpy().dtype
             n = int(np.prod(shape, dtype=np.int64)) * np_dtype.itemsize
             out[k] = torch.from_numpy(flat[at:at + n].view(np_dtype).reshape(shape).copy())
+        self._hand_back()
         return {k: out[k] for k in self.order}
+
+    def _hand_back(self) -> None:
+        if self._slot is not None:
+            ref, self._slot, self.buffer = self._slot, None, None
+            shm.release(ref)
+
+    def __del__(self) -> None:
+        self._hand_back()
 
     def pin_memory(self) -> dict[str, Any]:
         """For DataLoader(pin_memory=True): the batch, pinned."""
@@ -629,14 +817,26 @@ class PackedBatch:
         return pin_memory(self.unpack())
 
 
+def _packed_from_slot(ref: shm.SlotRef, layout: list, other: dict[str, Any], order: list[str]) -> PackedBatch:
+    return PackedBatch(shm.attach(ref), layout, other, order, slot=ref)
+
+
+def _packed_from_tensor(buffer: torch.Tensor, layout: list, other: dict[str, Any], order: list[str]) -> PackedBatch:
+    return PackedBatch(buffer.numpy(), layout, other, order)
+
+
 def collate_packed(batch: list[dict[str, Any]] | SampleBatch) -> dict[str, Any] | PackedBatch | SampleBatch:
     """`collate`, but in a DataLoader worker the batch leaves as one buffer: a `SampleBatch` as its rows (the
     receiving process views its keys out), a list of samples packed by `PackedBatch`."""
     if torch.utils.data.get_worker_info() is None:
         return collate(batch)
     if isinstance(batch, SampleBatch):
-        batch._collated = None
+        batch.to_shared()
         return batch
+    if isinstance(batch, _FrameBatch):
+        packed = batch.pack()
+        if packed is not None:
+            return packed
     return PackedBatch.pack(collate(batch))
 
 

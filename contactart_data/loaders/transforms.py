@@ -85,38 +85,66 @@ class RotateUp:
     angle uniform in [-max_angle, max_angle] rad: points, part poses, boxes, joint axes and pivots and the hand
     move together, and the pose targets (`part_rot6d`, `part_nocs_trans`, `part_center`) are recomputed from the
     moved poses. NOCS, scales, `nocs_box`, joint states and qpos are invariant; `intrinsics`, `extrinsics`,
-    `pixel` and `crop` no longer describe the rotated points."""
+    `pixel` and `crop` no longer describe the rotated points. The math is `turn_about_up`'s, which a model's
+    batch assembly calls on a whole batch at once."""
 
     def __init__(self, max_angle: float = np.pi):
         self.max_angle = max_angle
 
+    def angle(self, rng: np.random.Generator) -> float:
+        """The draw of one sample's angle (rad)."""
+        return rng.uniform(-self.max_angle, self.max_angle)
+
     def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
         """Rotate points and GT consistently."""
-        angle = rng.uniform(-self.max_angle, self.max_angle)
-        R = axis_angle_to_matrix(sample["up"], angle)
+        angle = self.angle(rng)
         c = np.asarray(sample.get("_center", sample["points"].astype(np.float64).mean(0)), dtype=np.float64)
-        valid = sample["slot_valid"]
-
-        def move(p: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
-            out = (p.astype(np.float64) - c) @ R.T + c
-            if keep is not None:  # padded slots stay zero
-                out = np.where(keep.reshape(keep.shape + (1,) * (out.ndim - keep.ndim)), out, 0.0)
-            return out.astype(np.float32)
-
-        sample["points"] = move(sample["points"])
-        sample["part_rot"] = np.where(valid[:, None, None], R @ sample["part_rot"].astype(np.float64), 0.0
-                                      ).astype(np.float32)
-        sample["part_trans"] = move(sample["part_trans"], valid)
-        sample["boxes"] = move(sample["boxes"], valid)
-        moving = sample["joint_type"] != 0
-        sample["joint_axis"] = (sample["joint_axis"].astype(np.float64) @ R.T).astype(np.float32)
-        sample["joint_pivot"] = move(sample["joint_pivot"], moving)
-        sample["hand_joints"] = move(sample["hand_joints"])
-        set_pose_targets(sample)
-        # MANO: x = Rg (v - J0) + J0 + t, so rotating x gives Rg' = R Rg and t' = R (J0 + t - c) + c - J0.
-        j0 = rest_wrist(sample)
-        pose = sample["hand_pose"].astype(np.float64).copy()
-        pose[:3] = matrix_to_axis_angle_np(R @ axis_angle_to_matrix_np(pose[:3]))
-        sample["hand_pose"] = pose.astype(np.float32)
-        sample["hand_trans"] = (R @ (j0 + sample["hand_trans"] - c) + c - j0).astype(np.float32)
+        keys = [k for k in TURNED_KEYS if k in sample]
+        batch = {k: np.asarray(sample[k])[None] for k in keys}
+        turn_about_up(batch, np.array([angle]), c[None], rest_wrist(sample)[None])
+        for k in keys:
+            sample[k] = batch[k][0]
         return sample
+
+
+# The keys `turn_about_up` reads or writes.
+TURNED_KEYS = ("up", "points", "part_rot", "part_trans", "boxes", "slot_valid", "joint_type", "joint_axis",
+               "joint_pivot", "hand_joints", "hand_pose", "hand_trans", "part_scale", "box_center", "part_extents",
+               "nocs_center", "part_rot6d", "part_nocs_scale", "part_nocs_trans", "nocs_box", "part_center")
+
+
+def turn_about_up(s: Sample, angles: np.ndarray, centers: np.ndarray, wrists: np.ndarray) -> Sample:
+    """Samples with a leading batch axis B (numpy: `points` [B, N, 3], `part_rot` [B, P, 3, 3], ...), sample b
+    turned by `angles[b]` rad about its `up` [B, 3] through `centers[b]` [B, 3] (camera frame, m); `wrists`
+    [B, 3] is the rest wrist J0 of each sample's hand shape (`rest_wrist`). In place; returns `s`.
+
+    Every moved point x becomes R (x - c) + c, every rotation R_part becomes R R_part; padded slots stay zero.
+    MANO: x = Rg (v - J0) + J0 + t, so rotating x gives Rg' = R Rg and t' = R (J0 + t - c) + c - J0."""
+    R = axis_angle_to_matrix(s["up"], angles)  # [B, 3, 3]
+    Rt = R.transpose(0, 2, 1)
+    c = np.asarray(centers, dtype=np.float64)
+    valid = s["slot_valid"]
+
+    def move(p: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
+        flat = p.astype(np.float64).reshape(len(p), -1, 3)
+        out = ((flat - c[:, None]) @ Rt + c[:, None]).reshape(p.shape)
+        if keep is not None:  # padded slots stay zero
+            out = np.where(keep.reshape(keep.shape + (1,) * (out.ndim - keep.ndim)), out, 0.0)
+        return out.astype(np.float32)
+
+    s["points"] = move(s["points"])
+    s["part_rot"] = np.where(valid[..., None, None], R[:, None] @ s["part_rot"].astype(np.float64), 0.0
+                             ).astype(np.float32)
+    s["part_trans"] = move(s["part_trans"], valid)
+    s["boxes"] = move(s["boxes"], valid)
+    moving = s["joint_type"] != 0
+    s["joint_axis"] = (s["joint_axis"].astype(np.float64) @ Rt).astype(np.float32)
+    s["joint_pivot"] = move(s["joint_pivot"], moving)
+    s["hand_joints"] = move(s["hand_joints"])
+    set_pose_targets(s)
+    j0 = np.asarray(wrists, dtype=np.float64)
+    pose = s["hand_pose"].astype(np.float64).copy()
+    pose[:, :3] = matrix_to_axis_angle_np(R @ axis_angle_to_matrix_np(pose[:, :3]))
+    s["hand_pose"] = pose.astype(np.float32)
+    s["hand_trans"] = ((R @ (j0 + s["hand_trans"] - c)[..., None])[..., 0] + c - j0).astype(np.float32)
+    return s

@@ -50,17 +50,31 @@ class Samples:
         out = {k: v[idx] for k, v in self.tensors.items()}
         if rotate_up > 0:
             from contactart_data.loaders import RotateUp
+            from contactart_data.loaders.transforms import TURNED_KEYS, turn_about_up
 
+            # One vectorised turn of the whole batch (the per-sample RotateUp loop cost ~49 ms of a ~400 ms
+            # step here: docs/benchmarks.md, "Model"); the angles are RotateUp's draws, sample by sample.
             turn = RotateUp(rotate_up)
-            moved = []
-            for i in range(len(idx)):
-                one = {k: v[i].numpy().copy() for k, v in out.items()}
-                one["_hand_model"] = self.dataset["hand_model"]
-                one = turn(one, stable_rng(*seed, i))
-                moved.append(one)
-            for k in out:
-                out[k] = torch.from_numpy(np.stack([m[k] for m in moved]))
+            angles = np.array([turn.angle(stable_rng(*seed, i)) for i in range(len(idx))])
+            moved = {k: out[k].numpy().copy() for k in TURNED_KEYS if k in out}
+            centers = moved["points"].astype(np.float64).mean(1)
+            turn_about_up(moved, angles, centers, self._rest_wrists(out["hand_shape"]))
+            for k, v in moved.items():
+                out[k] = torch.from_numpy(np.ascontiguousarray(v))
         return out
+
+    def _rest_wrists(self, shapes: torch.Tensor) -> np.ndarray:
+        """The rest wrist J0 [B, 3] of each hand shape [B, 10], from the dataset's hand model (one per shape)."""
+        from contactart_data.loaders.transforms import rest_wrist
+
+        cache = self.__dict__.setdefault("_wrists", {})
+        out = []
+        for shape in shapes.numpy():
+            key = shape.tobytes()
+            if key not in cache:
+                cache[key] = rest_wrist({"_hand_model": self.dataset["hand_model"], "hand_shape": shape})
+            out.append(cache[key])
+        return np.stack(out)
 
     def subset(self, n: int) -> Samples:
         """n samples evenly strided over the split (all when n >= len)."""
