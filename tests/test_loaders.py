@@ -512,7 +512,7 @@ def test_worker_batches_reuse_shared_memory_slots(store):
 def test_shared_memory_slot_protocol(monkeypatch):
     """The slot protocol of loaders/shm.py in one process: a taken slot is attached by its ref and unlinked
     then; released, it is taken again (the same segment, the next generation); a stale ref is refused; a full
-    pool returns None (the caller sends a fresh buffer)."""
+    pool, or a full /dev/shm, returns None (the caller sends a fresh buffer)."""
     from contactart_data.loaders import shm
 
     if not shm.available():
@@ -537,3 +537,11 @@ def test_shared_memory_slot_protocol(monkeypatch):
     assert shm.take(10) is not None
     for s in shm._own:
         shm._attached.pop(s.name, None)
+    # a full tmpfs: the slot's pages cannot be reserved, so no slot (never a SIGBUS on a later write)
+    monkeypatch.setattr(shm, "_own", [])
+
+    def full(fd, offset, size):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "posix_fallocate", full)
+    assert shm.take(10) is None and not [f for f in os.listdir(shm.SHM_DIR) if f.startswith(f"contactart-shm-{os.getpid()}-")]

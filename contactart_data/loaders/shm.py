@@ -94,7 +94,9 @@ def _new_segment(payload_bytes: int) -> _Segment | None:
     except OSError:
         return None
     try:
-        os.ftruncate(fd, size)
+        # fallocate, not ftruncate: a sparse file on a full tmpfs (docker's 64 MB /dev/shm) maps fine and then
+        # kills the writer with SIGBUS on its first write; reserved pages fail here, with ENOSPC, instead
+        os.posix_fallocate(fd, 0, size)
         mm = mmap.mmap(fd, size)
     except OSError:
         os.close(fd)
