@@ -7,6 +7,10 @@
   split at a time, median over --inference clouds after 5 warm-up calls.
 - `--set` overrides a config entry as `contactart train --set` does (e.g. `data.train_split=all
   data.points=256 train.batch_size=4` for a smoke run on a small store).
+- **TTA** (`--tta N`, default 10; 0 skips it): `tta_predict` (the config's `tta.*`: steps of L_adv into the
+  allowed parameters, then the prediction, then the reset) on one val cloud at a time, with a discriminator of
+  the config's `adv.*` shape (untrained: the cost does not depend on its weights), median over N clouds after
+  2 warm-up calls, beside the same run's inference figure.
 - **Contacts + hand** (with a contact head, e.g. `--set contact.head=diffusion`): per frame, the network,
   the contact sampling and the hand refinement, medians over --inference frames with contacts.
 - **Training loop vs bare loop**: `train_category` (batch assembly with the RotateUp augmentation, learning-rate
@@ -86,6 +90,27 @@ def time_bare(config, train, steps: int) -> float:
     return (time.perf_counter() - start) / steps
 
 
+def time_tta(net, config, val, box, frames: int, inference_s: float) -> None:
+    """Per frame at batch 1: `tta_predict` with the config's TTA settings and an untrained discriminator."""
+    from contactart_data.model.discriminator import BoxDiscriminator
+    from contactart_data.model.tta import tta_predict
+
+    disc = BoxDiscriminator(val.tensors["slot_valid"].shape[1], config.adv.hidden, config.adv.frame)
+    t = val.tensors
+    times = []
+    for k in range(2 + frames):
+        i = k % len(val)
+        one = {"points": t["points"][i: i + 1], "n_valid": t["n_valid"][i: i + 1]}
+        a = time.perf_counter()
+        tta_predict(net, disc, one, box, config)
+        if k >= 2:
+            times.append(time.perf_counter() - a)
+    med = 1000 * statistics.median(times)
+    tta = config.tta
+    print(f"TTA, batch 1 ({tta.steps} steps of L_adv into {tta.params} parameters, lr {tta.lr:g}, unit {tta.unit}): "
+          f"median {med:.1f} ms per frame (goal <= 1000), {med / (1000 * inference_s):.1f}x the inference above")
+
+
 def time_contacts(net, config, val, calls: int) -> None:
     """Per frame at batch 1: the network, contact sampling (contact.samples maps of contact.sample_steps
     steps) and hand refinement (hand.iters steps) from a noisy initial hand towards the frame's predicted
@@ -136,6 +161,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--inference", type=int, default=50, help="timed inference calls (after 5 warm-up calls)")
+    ap.add_argument("--tta", type=int, default=10, help="timed TTA frames (after 2 warm-up frames); 0 skips it")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                     help="override a config entry (repeatable), applied after --store and --threads")
     args = ap.parse_args()
@@ -162,6 +188,8 @@ def main() -> None:
             times.append(time.perf_counter() - t0)
     print(f"inference, batch 1 ({config.method}, recovery {config.pose.recovery}): median "
           f"{1000 * statistics.median(times):.1f} ms per frame (p90 {1000 * sorted(times)[int(0.9 * len(times))]:.1f})")
+    if args.tta > 0 and net.rot_head is not None:
+        time_tta(net, config, val, box, args.tta, statistics.median(times))
     if net.contact is not None:
         time_contacts(net, config, val, args.inference)
     loop, bare = [], []

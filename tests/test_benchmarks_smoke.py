@@ -29,7 +29,7 @@ SMOKE = {
         r"^\| in-order \| 0 \| store \|.*\| \d+\.\d\d \| \d+ \| \d+\.\d\d \|",
     ),
     "model_bench.py": (
-        ["--store", "{store}", "--steps", "2", "--repeats", "1", "--threads", "1", "--inference", "3",
+        ["--store", "{store}", "--steps", "2", "--repeats", "1", "--threads", "1", "--inference", "3", "--tta", "2",
          "--set", "data.train_split=all", "--set", "data.val_split=all", "--set", "data.points=256",
          "--set", "train.batch_size=4"],
         r"loop / bare = \d+\.\d{3}$",

@@ -200,7 +200,6 @@ def test_read_frames_batch_equals_read_frames_in_one_store_call(small_dataset, m
 def test_frame_dataset_batch_equals_its_samples(small_dataset, monkeypatch):
     """FrameDataset.__getitems__ (what a DataLoader with a batch size calls) gives exactly the samples that
     indexing one by one gives, and reads the batch's images in one store call."""
-    import torch
 
     from contactart_data.loaders import FrameDataset
 
@@ -211,7 +210,14 @@ def test_frame_dataset_batch_equals_its_samples(small_dataset, monkeypatch):
     batch = fd.__getitems__(idx)
     assert len([c for c in calls if c >= 3 * len(idx)]) == 1, calls  # one call for every image of the batch
     assert len(batch) == len(one)
-    for a, b in zip(batch, one, strict=True):
+    _same_samples(batch, one)
+
+
+def _same_samples(got, want):
+    """Samples (or batches) equal key by key: the same keys in the same order, dtypes and values."""
+    import torch
+
+    for a, b in zip(got, want, strict=True):
         assert list(a) == list(b)
         for key in b:
             if isinstance(b[key], torch.Tensor):
@@ -229,7 +235,6 @@ def test_frame_dataset_workers_decode_into_reused_slots(small_dataset):
     (loaders/shm.py) beside its other keys: the batches equal 0 workers' key by key (segmentation int64, the
     same key order), the workers reuse a few slots for many batches, and a custom collate_fn still gets the
     list of samples."""
-    import torch
 
     from contactart_data.loaders import FrameDataset, shm
 
@@ -242,12 +247,6 @@ def test_frame_dataset_workers_decode_into_reused_slots(small_dataset):
     two = list(fd.dataloader(batch_size=3, sampler=order, num_workers=2))
     used = set(shm._attached) - before
     assert len(two) == len(zero) >= 12 and 2 <= len(used) <= 6, (len(two), len(used))
-    for a, b in zip(two, zero, strict=True):
-        assert list(a) == list(b)
-        for key in b:
-            if isinstance(b[key], torch.Tensor):
-                assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
-            else:
-                assert a[key] == b[key], key
+    _same_samples(two, zero)
     custom = list(fd.dataloader(batch_size=3, sampler=order[:6], num_workers=1, collate_fn=_frames_of))
     assert [int(f) for b in custom for f in b] == [int(f) for b in zero[:2] for f in b["frame"]]
