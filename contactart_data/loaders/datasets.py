@@ -202,7 +202,7 @@ class _StoreDataset(torch.utils.data.Dataset):
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        rows = None
+        rows, cached = None, None
         if self.cache_dir is not None:
             cached = self._cache_file(k, view)
             got = setcache.read_set(cached, ("rows",), with_meta=True)
@@ -218,8 +218,8 @@ class _StoreDataset(torch.utils.data.Dataset):
             if self._layout is None:
                 self._layout = _row_layout(framed, max(self.max_parts.values()), max(self.max_joints.values()))
             rows = _pack_rows(framed, self._layout)
-            if self.cache_dir is not None:
-                setcache.write_set(self._cache_file(k, view), {"rows": rows},
+            if cached is not None:
+                setcache.write_set(cached, {"rows": rows},
                                    [[key_, dt.str, list(shape), at, n] for key_, dt, shape, at, n in self._layout])
         self._cache[key] = rows
         while len(self._cache) > self.cache_sets:
@@ -479,6 +479,8 @@ class SampleBatch(Sequence):
         self._rows, self.layout, self.P, self.J, self.extra = rows, layout, P, J, extra
         self.shape = tuple(rows.shape) if rows is not None else shape
         self._sources, self._slot = sources, slot  # slot: set in the receiving process, released there
+        self._slot_out: shm.SlotRef | None = None  # set in the sending worker (to_shared)
+        self._shared: torch.Tensor | None = None  # to_shared's torch buffer when no slot could be had
         self._collated: dict[str, Any] | None = None
 
     def _gather(self, dest: np.ndarray) -> np.ndarray:
@@ -501,24 +503,20 @@ class SampleBatch(Sequence):
         have, a fresh torch shared-memory buffer), so that they cross without being pickled."""
         if self._rows is not None:
             return
-        got = shm.take(self.shape[0] * self.shape[1])
+        n = self.shape[0] * self.shape[1]
+        got = shm.take(n)
         if got is not None:
-            ref, view = got
-            self._gather(view.reshape(self.shape))
-            self._slot_out = ref
-            return
-        t = torch.empty(0, dtype=torch.uint8)
-        t = t.new(t._typed_storage()._new_shared(max(1, self.shape[0] * self.shape[1])))
-        self._shared = t[:self.shape[0] * self.shape[1]].view(self.shape)
-        self._gather(self._shared.numpy())
+            self._slot_out, view = got
+        else:
+            t = torch.empty(0, dtype=torch.uint8)
+            self._shared = t.new(t._typed_storage()._new_shared(max(1, n)))[:n]
+            view = self._shared.numpy()
+        self._rows = self._gather(view.reshape(self.shape))
 
     def __reduce__(self):
-        ref = getattr(self, "_slot_out", None)
-        if ref is not None:
-            return (_batch_from_slot, (ref, self.shape, self.layout, self.P, self.J, self.extra))
-        shared = getattr(self, "_shared", None)
-        if shared is None:
-            shared = torch.from_numpy(self.rows)
+        if self._slot_out is not None:
+            return (_batch_from_slot, (self._slot_out, self.shape, self.layout, self.P, self.J, self.extra))
+        shared = self._shared.view(self.shape) if self._shared is not None else torch.from_numpy(self.rows)
         return (_batch_from_tensor, (shared, self.layout, self.P, self.J, self.extra))
 
     @property
@@ -653,10 +651,8 @@ class _FrameBatch(Sequence):
         head_c, ident_c = collate(head), collate(ident)
         B = len(self.rows)
         tensors = {k: v.contiguous() for k, v in (*head_c.items(), *ident_c.items()) if isinstance(v, torch.Tensor)}
-        layout, offset, image_at = [], 0, {}
-        for k, v in tensors.items():
-            layout.append((k, v.dtype, tuple(v.shape), offset))
-            offset += -(-v.numel() * v.element_size() // 8) * 8
+        layout, offset = _packed_layout(tensors)
+        image_at = {}
         for key, (shape, out_dtype, _) in shapes.items():
             n = int(np.prod(shape, dtype=np.int64)) * out_dtype.itemsize
             image_at[key] = (offset, n)
@@ -666,10 +662,7 @@ class _FrameBatch(Sequence):
         if got is None:
             return None
         ref, buffer = got
-        for (_, _, _, at), v in zip(layout[:len(tensors)], tensors.values(), strict=True):
-            n = v.numel() * v.element_size()
-            if n:
-                buffer[at:at + n] = v.reshape(-1).view(torch.uint8).numpy()
+        _write_packed(buffer, layout[:len(tensors)], tensors)
         reads = []
         for b, (k, _, t) in enumerate(self.rows):
             out = {}
@@ -756,6 +749,24 @@ def collate(batch: Sequence[dict[str, Any]] | SampleBatch) -> dict[str, Any]:
     return out
 
 
+def _packed_layout(tensors: dict[str, torch.Tensor], offset: int = 0) -> tuple[list, int]:
+    """(key, dtype, shape, byte offset) of each tensor in one buffer, 8-byte aligned from `offset`; and the
+    offset after the last."""
+    layout = []
+    for k, v in tensors.items():
+        layout.append((k, v.dtype, tuple(v.shape), offset))
+        offset += -(-v.numel() * v.element_size() // 8) * 8
+    return layout, offset
+
+
+def _write_packed(buffer: np.ndarray, layout: list, tensors: dict[str, torch.Tensor]) -> None:
+    """Copy each tensor into `buffer` (uint8) at its layout offset."""
+    for (_, _, _, at), v in zip(layout, tensors.values(), strict=True):
+        n = v.numel() * v.element_size()
+        if n:
+            buffer[at:at + n] = v.reshape(-1).view(torch.uint8).numpy()
+
+
 class PackedBatch:
     """A collated batch as one uint8 buffer plus its layout, so that a worker sends one buffer per batch: a
     shared-memory slot that the receiving process hands back after `unpack` (loaders/shm.py), or, with none
@@ -771,16 +782,10 @@ class PackedBatch:
     def pack(cls, batch: dict[str, Any]) -> PackedBatch:
         """Copy the batch's tensors into one buffer, each at an 8-byte aligned offset."""
         tensors = {k: v.contiguous() for k, v in batch.items() if isinstance(v, torch.Tensor)}
-        layout, offset = [], 0
-        for k, v in tensors.items():
-            layout.append((k, v.dtype, tuple(v.shape), offset))
-            offset += -(-v.numel() * v.element_size() // 8) * 8
+        layout, offset = _packed_layout(tensors)
         got = shm.take(offset) if torch.utils.data.get_worker_info() is not None else None
         buffer = got[1] if got is not None else np.empty(offset, dtype=np.uint8)
-        for (_, _, _, at), v in zip(layout, tensors.values(), strict=True):
-            n = v.numel() * v.element_size()
-            if n:
-                buffer[at:at + n] = v.reshape(-1).view(torch.uint8).numpy()
+        _write_packed(buffer, layout, tensors)
         packed = cls(buffer, layout, {k: v for k, v in batch.items() if k not in tensors}, list(batch))
         packed._slot_out = got[0] if got is not None else None
         return packed

@@ -7,7 +7,7 @@ costs nothing next to a ~1 s training step on 2 cores (benchmarks/model_bench.py
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -37,6 +37,7 @@ class Samples:
     tensors: dict[str, torch.Tensor]
     ids: dict[str, list[Any]]
     dataset: dict[str, Any]           # path, snapshot_id, version, split, label set, hand_model, instances
+    _wrists: dict[bytes, np.ndarray] = field(default_factory=dict, repr=False, compare=False)  # rest wrist by shape
 
     def __len__(self) -> int:
         return len(self.tensors["points"])
@@ -67,13 +68,12 @@ class Samples:
         """The rest wrist J0 [B, 3] of each hand shape [B, 10], from the dataset's hand model (one per shape)."""
         from contactart_data.loaders.transforms import rest_wrist
 
-        cache = self.__dict__.setdefault("_wrists", {})
         out = []
         for shape in shapes.numpy():
             key = shape.tobytes()
-            if key not in cache:
-                cache[key] = rest_wrist({"_hand_model": self.dataset["hand_model"], "hand_shape": shape})
-            out.append(cache[key])
+            if key not in self._wrists:
+                self._wrists[key] = rest_wrist({"_hand_model": self.dataset["hand_model"], "hand_shape": shape})
+            out.append(self._wrists[key])
         return np.stack(out)
 
     def subset(self, n: int) -> Samples:
