@@ -5,6 +5,7 @@ Networks are small and random, clouds synthetic: each test takes well under a se
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,6 +14,7 @@ from contactart_data.conventions.nocs import box_corners
 from contactart_data.model.config import ModelConfig, TTAConfig, config_from_dict
 from contactart_data.model.discriminator import BoxDiscriminator, adv_loss, d_loss, normalise_boxes
 from contactart_data.model.estimator import build_net
+from contactart_data.model.metrics import TABLE_METRICS
 from contactart_data.model.tta import INPUT_KEYS, adapt, tta_parameters, tta_predict
 
 TINY = {"sa": [[32, 0.2, 8, [16, 16, 32]], [None, 0.0, 0, [32, 64]]], "fp": [[64, 32], [32, 32]],
@@ -135,3 +137,39 @@ def test_poisoned_ground_truth_leaves_tta_unchanged():
     again = tta_predict(net, disc, poisoned, box, cfg)
     for k in ("rot", "scale", "trans", "boxes"):
         assert torch.equal(clean[k], again[k]), k
+
+
+def _tta_results(cats: dict[str, tuple[float, float]]) -> dict:
+    """A results.json of `contactart eval --tta` whose every metric is a (w/o, w/) pair per category."""
+    return {"categories": {c: {k: a for k, _, _ in TABLE_METRICS} for c, (a, _) in cats.items()},
+            "categories_tta": {c: {k: b for k, _, _ in TABLE_METRICS} for c, (_, b) in cats.items()}}
+
+
+def test_tta_table_means_stds_and_improved_counts():
+    """tools/tta_table.py (docs/results.md's Table 7 over seeds): mean ± sample std per category, the change of
+    the means, the seeds in which TTA moved each metric the right way, and the Average's std per seed index."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("tta_table", Path(__file__).parents[1] / "tools" / "tta_table.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    runs = [_tta_results({"laptop": (10.0, 8.0), "safe": (20.0, 22.0)}),
+            _tta_results({"laptop": (14.0, 14.0), "safe": (30.0, 31.0)})]
+    rows = tool.table_rows(tool.seed_values(runs))
+    by = {}
+    cat = None
+    for r in rows:
+        cat = r[0] or cat
+        by[(cat, r[1])] = r
+    lap_r = by[("laptop", "R_err ↓")]
+    assert lap_r[2:] == ["2", "12.00 ± 2.83", "11.00 ± 4.24", "-8.3", "1/2"]   # 8 < 10 better, 14 == 14 not
+    assert by[("laptop", "mIoU ↑")][6] == "0/2"                                # up is better for mIoU
+    assert by[("safe", "mIoU ↑")][6] == "2/2" and by[("safe", "R_err ↓")][6] == "0/2"
+    # Average per seed: (10+20)/2=15, (14+30)/2=22 -> 18.5 ± 4.95; w/: 15, 22.5 -> 18.75 ± 5.30
+    assert by[("Average", "R_err ↓")][3:6] == ["18.50 ± 4.95", "18.75 ± 5.30", "+1.4"]
+    # unequal seed counts: the Average is the mean of the category means, without a std
+    rows = tool.table_rows(tool.seed_values(runs + [_tta_results({"laptop": (12.0, 9.0)})]))
+    avg = [r for r in rows if r[0] == "Average"][0]
+    assert avg[3] == f"{(12.0 + 25.0) / 2:.2f}" and "±" not in avg[4]
+    with pytest.raises(SystemExit, match="no TTA figures"):
+        tool.seed_values([{"categories": {"laptop": {}}}])
