@@ -151,24 +151,23 @@ class FrameViews(TorchDataset):
 
 def unpack_sample(sample: dict | list) -> list[dict]:
     """The samples of a FrameViews worker's sample or batch, viewed out of its one shared buffer (no copy); from
-    a shared-memory slot, copied out and the slot handed back (as the loaders do)."""
+    a shared-memory slot, viewed out of a lease of it, the slot handed back when the views are gone (as the
+    loaders do, `PackedBatch.unpack`)."""
     if isinstance(sample, list):
         return sample
     if "packed" not in sample:
         return [sample]
     ref = sample["packed"] if isinstance(sample["packed"], shm.SlotRef) else None
-    flat = shm.attach(ref) if ref is not None else sample["packed"].numpy()
+    flat = shm.lease(ref) if ref is not None else sample["packed"].numpy()
     samples, at = [], 0
     for _ in range(sample.get("samples", 1)):
         out = {}
         for k, dtype, shape in sample["layout"]:
             n = int(np.prod(shape)) * np.dtype(dtype).itemsize
             x = flat[at:at + n].view(dtype).reshape(shape)
-            out[k] = torch.from_numpy(x.copy() if ref is not None else x)
+            out[k] = torch.from_numpy(x)
             at += n
         samples.append(out)
-    if ref is not None:
-        shm.release(ref)
     return samples
 
 

@@ -3,6 +3,7 @@ determinism across worker counts and start methods, transforms and errors."""
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import shutil
@@ -535,6 +536,18 @@ def test_shared_memory_slot_protocol(monkeypatch):
         shm.release(r)
     shm.release(ref2)
     assert shm.take(10) is not None
+    # a lease: the slot stays taken while any view of the leased payload (or a tensor on it) lives
+    ref3, view = shm.take(64)
+    view[:] = 7
+    leased = shm.lease(ref3)
+    seg = shm._attached[ref3.name]
+    tensor = torch.from_numpy(leased[8:40].view(np.float32).reshape(2, 4))
+    del leased, view
+    gc.collect()
+    assert seg.header[0] == shm.TAKEN and float(tensor[0, 0]) == np.frombuffer(bytes([7] * 4), np.float32)[0]
+    del tensor
+    gc.collect()
+    assert seg.header[0] == shm.FREE
     for s in shm._own:
         shm._attached.pop(s.name, None)
     # a full tmpfs: the slot's pages cannot be reserved, so no slot (never a SIGBUS on a later write)

@@ -234,7 +234,9 @@ def test_frame_dataset_workers_decode_into_reused_slots(small_dataset):
     """With DataLoader workers, a FrameDataset batch's images are decoded straight into a shared-memory slot
     (loaders/shm.py) beside its other keys: the batches equal 0 workers' key by key (segmentation int64, the
     same key order), the workers reuse a few slots for many batches, and a custom collate_fn still gets the
-    list of samples."""
+    list of samples. A batch's tensors are views of its slot (no copy), so a slot comes back when its batch is
+    gone: batches a user keeps are never overwritten, and past 8 kept a worker sends fresh buffers."""
+    import torch
 
     from contactart_data.loaders import FrameDataset, shm
 
@@ -244,9 +246,23 @@ def test_frame_dataset_workers_decode_into_reused_slots(small_dataset):
     order = np.random.default_rng(0).permutation(len(fd)).tolist() * 2
     zero = list(fd.dataloader(batch_size=3, sampler=order, num_workers=0))
     before = set(shm._attached)
-    two = list(fd.dataloader(batch_size=3, sampler=order, num_workers=2))
+    two = []
+    for b in fd.dataloader(batch_size=3, sampler=order, num_workers=2):
+        assert b["rgb"].untyped_storage().data_ptr() != 0
+        two.append({k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in b.items()})  # b's slot goes back
     used = set(shm._attached) - before
     assert len(two) == len(zero) >= 12 and 2 <= len(used) <= 6, (len(two), len(used))
     _same_samples(two, zero)
+    # every batch kept alive: 2 x 18+ batches of one, more than a worker's 8 slots; each stays as it arrived
+    zero_1 = list(fd.dataloader(batch_size=1, sampler=order, num_workers=0))
+    before = set(shm._attached)
+    kept = list(fd.dataloader(batch_size=1, sampler=order, num_workers=2))
+    used = set(shm._attached) - before
+    assert len(kept) >= 36 and len(used) == 16, (len(kept), len(used))
+    _same_samples(kept, zero_1)
+    del kept
+    again = [{k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in b.items()}
+             for b in fd.dataloader(batch_size=3, sampler=order, num_workers=2)]
+    _same_samples(again, zero)
     custom = list(fd.dataloader(batch_size=3, sampler=order[:6], num_workers=1, collate_fn=_frames_of))
     assert [int(f) for b in custom for f in b] == [int(f) for b in zero[:2] for f in b["frame"]]

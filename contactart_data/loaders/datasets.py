@@ -796,15 +796,24 @@ class PackedBatch:
         return (_packed_from_tensor, (torch.from_numpy(self.buffer), self.layout, self.other, self.order))
 
     def unpack(self) -> dict[str, Any]:
-        """The batch again, each tensor its own copy (views of one buffer as different dtypes could not be
-        saved with torch.save); copied by numpy, single-threaded (see `_rows_to_batch`). Hands the slot back."""
+        """The batch again, without a copy: each tensor is a numpy view of the buffer, with a storage of its own
+        (`torch.from_numpy`; views of one torch buffer as different dtypes could not be saved with torch.save).
+        A slot's buffer is leased (`shm.lease`): the slot goes back to its worker when the batch's last tensor
+        is gone. (The copy this replaces cost ~0.64 ms of the main process's time a 2.8 MB frame-view,
+        docs/benchmarks.md "Store".) Unpack once: the batch owns the buffer from then on."""
+        if self.buffer is None:
+            raise RuntimeError("this batch was unpacked already (its buffer belongs to the first unpack)")
         out = dict(self.other)
-        flat = self.buffer
+        if self._slot is not None:
+            ref, self._slot = self._slot, None
+            flat = shm.lease(ref)
+        else:
+            flat = self.buffer
+        self.buffer = None
         for k, dtype, shape, at in self.layout:
             np_dtype = torch.empty((), dtype=dtype).numpy().dtype
             n = int(np.prod(shape, dtype=np.int64)) * np_dtype.itemsize
-            out[k] = torch.from_numpy(flat[at:at + n].view(np_dtype).reshape(shape).copy())
-        self._hand_back()
+            out[k] = torch.from_numpy(flat[at:at + n].view(np_dtype).reshape(shape))
         return {k: out[k] for k in self.order}
 
     def _hand_back(self) -> None:

@@ -5,11 +5,13 @@ buffer made for every batch pays for its fresh pages: each 4 KiB tmpfs page is f
 write (~3 ms for the 2.8 MB of a frame-view, measured in docs/benchmarks.md "Store"), and again when the main
 process first reads it. Here a worker keeps a few segments (files under /dev/shm) and writes each batch into a
 slot that the main process has handed back: the batch crosses the pipe as a name, a generation and a length
-(`SlotRef`); the main process maps each segment once, copies the batch out and frees the slot.
+(`SlotRef`); the main process maps each segment once, and either copies the batch out and frees the slot, or
+keeps the batch's tensors as views of the slot (`lease`) and frees it when the last of them is gone.
 
 Protocol: a segment is one slot, a 64-byte header and then its payload. The header's first uint32 is the state,
 0 free or 1 taken; the second is a generation that the worker bumps on every take. The worker writes only a
-free slot; the consumer frees it once it has copied the batch out (or drops it unread), and checks on arrival
+free slot; the consumer frees it once it has copied the batch out, or once nothing views it any more (or drops it
+unread), and checks on arrival
 that the generation is the one sent, so a slot reused too early is an error, never a silently changed batch. A
 worker with no free slot large enough makes a new one, up to `MAX_SLOTS`; past that `take` returns None and the
 caller uses a fresh torch buffer, as before.
@@ -25,6 +27,7 @@ from __future__ import annotations
 import mmap
 import os
 import secrets
+import weakref
 from dataclasses import dataclass
 from multiprocessing import util
 
@@ -169,3 +172,17 @@ def release(ref: SlotRef) -> None:
     seg = _attached.get(ref.name)
     if seg is not None and int(seg.header[1]) == ref.generation:
         seg.header[0] = FREE
+
+
+def lease(ref: SlotRef) -> np.ndarray:
+    """In the consumer: the slot's payload as a uint8 array of `ref.nbytes` bytes that owns the slot: it goes back
+    to its worker once this array and every array or tensor viewing it are gone (a batch handed out without a
+    copy). The worker writes only a freed slot, so a batch kept alive is never overwritten; while a consumer
+    keeps more than `MAX_SLOTS` of a worker's batches, that worker sends fresh buffers instead."""
+    attach(ref)  # maps it, and checks that the slot still holds this batch
+    arr = np.frombuffer(memoryview(_attached[ref.name].mm)[HEADER:HEADER + ref.nbytes], dtype=np.uint8)
+    # numpy holds the buffer through a memoryview of its own: the base of `arr` and of every view of it (a
+    # view's base skips arrays that do not own their data), so it dies with the last of them
+    assert isinstance(arr.base, memoryview)
+    weakref.finalize(arr.base, release, ref)
+    return arr
