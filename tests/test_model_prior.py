@@ -4,6 +4,7 @@ Networks are small and random, clouds synthetic: each test takes well under a se
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from contactart_data.model.config import ModelConfig, TTAConfig, config_from_dic
 from contactart_data.model.discriminator import BoxDiscriminator, adv_loss, d_loss, normalise_boxes
 from contactart_data.model.estimator import build_net
 from contactart_data.model.metrics import TABLE_METRICS
-from contactart_data.model.tta import INPUT_KEYS, adapt, tta_parameters, tta_predict
+from contactart_data.model.tta import INPUT_KEYS, adapt, d_scores, tta_parameters, tta_predict
 
 TINY = {"sa": [[32, 0.2, 8, [16, 16, 32]], [None, 0.0, 0, [32, 64]]], "fp": [[64, 32], [32, 32]],
         "head_hidden": 32, "rot_hidden": 32}
@@ -122,6 +123,27 @@ def test_reset_keeps_units_apart_and_no_reset_would_leak():
     plain = tta_predict(net, disc, b, box, dataclasses.replace(cfg, tta=TTAConfig(steps=0)))
     assert not torch.equal(plain["rot"], both["rot"])                           # TTA did something
 
+
+def test_d_scores_before_and_after_tta_and_no_change_to_predictions():
+    """tta_predict's optional D scores (the eval's "is D saturated or fooled" figure): one before and one after
+    per sample, equal to D's score of the un-adapted and of the adapted net (adapted here by hand), and asking
+    for them changes no prediction."""
+    cfg = _config(params="all", steps=3)
+    net, disc, box = _nets(cfg)
+    b = _cloud_batch(3)
+    scores: dict = {}
+    scored = tta_predict(net, disc, b, box, cfg, scores=scores)
+    plain = tta_predict(net, disc, b, box, cfg)
+    for k in ("rot", "scale", "trans", "boxes"):
+        assert torch.equal(scored[k], plain[k]), k
+    assert len(scores["before"]) == len(scores["after"]) == 3 and scores["seconds"] > 0
+    before = torch.tensor(scores["before"])
+    assert torch.allclose(before, d_scores(net, disc, b["points"], b["n_valid"], box), atol=1e-6)
+    for i in range(3):
+        adapted = copy.deepcopy(net)
+        adapt(adapted, disc, b["points"][i:i + 1], b["n_valid"][i:i + 1], box, cfg.tta)
+        mine = d_scores(adapted, disc, b["points"][i:i + 1], b["n_valid"][i:i + 1], box)
+        assert abs(float(mine[0]) - scores["after"][i]) < 1e-6 and abs(float(mine[0]) - before[i]) > 1e-4
 
 def test_poisoned_ground_truth_leaves_tta_unchanged():
     cfg = _config(params="norm", steps=2)

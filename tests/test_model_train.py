@@ -9,6 +9,7 @@ and `v1` after. A tiny network (two set abstractions) keeps every training run t
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -258,7 +259,9 @@ def test_training_with_the_discriminator_and_eval_with_tta(store, tmp_path):
     res = json.loads((tmp_path / "tta" / "results.json").read_text())
     w, wo = res["categories_tta"]["laptop"], res["categories"]["laptop"]
     assert w["pairs"] == wo["pairs"] > 0 and w["tta_seconds_per_frame"] > 0
+    assert set(w["d_score"]) == {"real", "before", "after"} and all(math.isfinite(v) for v in w["d_score"].values())
     assert "w/ TTA" in (tmp_path / "tta" / "results.md").read_text()
+    assert "D's mean score" in (tmp_path / "tta" / "results.md").read_text()
     # a checkpoint without a discriminator is refused for --tta
     plain = tmp_path / "runs" / "tiny-contactart"
     CliRunner().invoke(main, ["train", str(cfg), "--no-progress"])

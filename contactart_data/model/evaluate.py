@@ -138,14 +138,24 @@ def evaluate_samples_tta(net: PartPoseNet, disc: Any, mean_box: torch.Tensor, co
             keys.setdefault((e, v), []).append(i)
         groups = list(keys.values())
     chunks, started = [], time.time()
+    scores: dict[str, list[float]] = {}
+    real = []
     for g in groups:
         b = samples.batch(g)
         inputs = {k: b[k] for k in INPUT_KEYS}
         units = None if config.tta.unit == "frame" else [list(range(len(g)))]
-        res = tta_predict(net, disc, inputs, mean_box, config, units=units, generator=gen)
+        res = tta_predict(net, disc, inputs, mean_box, config, units=units, generator=gen, scores=scores)
         chunks.append(_pairs(res, b))
+        with torch.no_grad():     # the evaluation's own ground truth: what D scores as real (its training target 1)
+            real += disc.eval()(b["boxes"], b["slot_valid"] & (slot_point_counts(b) >= MIN_POINTS)).tolist()
+    seconds = (time.time() - started - scores.get("seconds", 0.0)) / max(len(samples), 1)
     out = _report(samples.category, _concat(chunks), None)
-    out["tta_seconds_per_frame"] = (time.time() - started) / max(len(samples), 1)
+    out["tta_seconds_per_frame"] = seconds    # the adaptation and prediction, without the D-score passes
+    # D's mean score (Eq 2's targets: 1 ground truth, 0 estimated): of the true boxes, and of the estimates
+    # before and after TTA. Real near 1 and estimates near 0 that TTA cannot lift: D saturated; estimates
+    # lifted near 1 with no better metrics: TTA fooled D.
+    out["d_score"] = {"real": float(np.mean(real)), "before": float(np.mean(scores["before"])),
+                      "after": float(np.mean(scores["after"]))}
     return out
 
 
@@ -300,6 +310,11 @@ def table_markdown(results: dict[str, Any], title: str | None = None) -> str:
                 lines.append(f"| {cat if i == 0 else ''} | {label} | {plain[cat][key]:.2f} | {r[key]:.2f} |")
         per_frame = [r["tta_seconds_per_frame"] for r in results["categories_tta"].values()]
         lines += ["", f"TTA time: {1000 * max(per_frame):.0f} ms per frame at most over the categories."]
+        scored = [(c, r["d_score"]) for c, r in results["categories_tta"].items() if "d_score" in r]
+        if scored:
+            lines += ["", "D's mean score (1: looks like ground truth, 0: looks estimated):", "",
+                      "| Category | true boxes | estimates w/o TTA | w/ TTA |", "|---|---|---|---|"]
+            lines += [f"| {c} | {d['real']:.3f} | {d['before']:.3f} | {d['after']:.3f} |" for c, d in scored]
     lines += _contact_markdown(results)
     return "\n".join(lines) + "\n"
 

@@ -7,6 +7,7 @@ points (and the count of valid points), and D's mask is the network's own segmen
 from __future__ import annotations
 
 import copy
+import time
 from collections.abc import Iterator
 
 import torch
@@ -68,23 +69,51 @@ def adapt(net: PartPoseNet, disc: BoxDiscriminator, points: torch.Tensor, n_vali
     return losses
 
 
+@torch.no_grad()
+def d_scores(net: PartPoseNet, disc: BoxDiscriminator, points: torch.Tensor, n_valid: torch.Tensor,
+             mean_box: torch.Tensor) -> torch.Tensor:
+    """(B,) D's score of the estimator's boxes as TTA judges them (differentiable boxes, predicted mask): 1 is
+    "looks like the ground truth", 0 "looks estimated" (Eq 2's targets). No ground truth is read."""
+    was = net.training
+    net.eval()
+    out = net(points)
+    scores = disc(differentiable_boxes(out, points, mean_box), predicted_visible(out, n_valid, MIN_POINTS))
+    net.train(was)
+    return scores
+
+
 def tta_predict(net: PartPoseNet, disc: BoxDiscriminator, batch: dict[str, torch.Tensor], mean_box: torch.Tensor,
                 config: ModelConfig, units: list[list[int]] | None = None,
-                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+                generator: torch.Generator | None = None,
+                scores: dict[str, list[float]] | None = None) -> dict[str, torch.Tensor]:
     """Predictions after TTA for every sample of `batch` (only INPUT_KEYS are read): each unit (a list of
-    sample indices; default one per sample) is adapted, predicted and, with `tta.reset`, undone."""
+    sample indices; default one per sample) is adapted, predicted and, with `tta.reset`, undone. With
+    `scores` (a dict), D's score of each sample before and after its unit's adaptation is appended to
+    scores["before"] and scores["after"] (`d_scores`; two more forward passes a unit, their time added to scores["seconds"]), to tell whether TTA moved
+    the estimates towards what D accepts."""
     tta = config.tta
     points, n_valid = batch["points"], batch["n_valid"]
     units = units if units is not None else [[i] for i in range(len(points))]
     start = copy.deepcopy(net.state_dict())
     parts: list[tuple[list[int], dict[str, torch.Tensor]]] = []
+    scoring = 0.0
     for unit in units:
         idx = torch.tensor(unit, dtype=torch.long)
         if tta.reset:
             net.load_state_dict(start)
+        if scores is not None:
+            t0 = time.perf_counter()
+            scores.setdefault("before", []).extend(d_scores(net, disc, points[idx], n_valid[idx], mean_box).tolist())
+            scoring += time.perf_counter() - t0
         adapt(net, disc, points[idx], n_valid[idx], mean_box, tta)
+        if scores is not None:
+            t0 = time.perf_counter()
+            scores.setdefault("after", []).extend(d_scores(net, disc, points[idx], n_valid[idx], mean_box).tolist())
+            scoring += time.perf_counter() - t0
         parts.append((unit, predict(net, points[idx], mean_box, config, generator=generator)))
     net.load_state_dict(start)
+    if scores is not None:
+        scores["seconds"] = scores.get("seconds", 0.0) + scoring  # so that a TTA time can leave the scoring out
     out: dict[str, torch.Tensor] = {}
     order = torch.tensor([i for unit, _ in parts for i in unit], dtype=torch.long)
     for k in parts[0][1]:
