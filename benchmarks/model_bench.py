@@ -95,7 +95,8 @@ def time_tta(net, config, val, box, frames: int, inference_s: float) -> None:
     from contactart_data.model.discriminator import BoxDiscriminator
     from contactart_data.model.tta import tta_predict
 
-    disc = BoxDiscriminator(val.tensors["slot_valid"].shape[1], config.adv.hidden, config.adv.frame)
+    disc = BoxDiscriminator(val.tensors["slot_valid"].shape[1], config.adv.hidden, config.adv.frame,
+                            config.adv.spectral_norm)
     t = val.tensors
     times = []
     for k in range(2 + frames):

@@ -145,6 +145,27 @@ def test_d_scores_before_and_after_tta_and_no_change_to_predictions():
         mine = d_scores(adapted, disc, b["points"][i:i + 1], b["n_valid"][i:i + 1], box)
         assert abs(float(mine[0]) - scores["after"][i]) < 1e-6 and abs(float(mine[0]) - before[i]) > 1e-4
 
+def test_spectral_norm_discriminator_has_unit_layers_and_round_trips():
+    """adv.spectral_norm: after D's training-mode passes (power iterations), every linear layer's largest
+    singular value is 1; the state dict loads into a fresh spectrally normalised D with the same scores."""
+    torch.manual_seed(0)
+    disc = BoxDiscriminator(3, hidden=16, spectral_norm=True).train()
+    boxes, mask = _boxes(), torch.tensor([[True, True, False]] * 4)
+    with torch.no_grad():                     # raw weights 10x larger: the normalised layers do not follow
+        for name, q in disc.named_parameters():
+            if name.endswith("original"):
+                q.mul_(10.0)
+    for _ in range(50):
+        disc(boxes, mask)
+    linears = [m for m in disc.modules() if isinstance(m, torch.nn.Linear)]
+    sigmas = [float(torch.linalg.matrix_norm(m.weight.detach(), 2)) for m in linears]
+    raw = [float(torch.linalg.matrix_norm(m.parametrizations.weight.original.detach(), 2)) for m in linears]
+    assert len(sigmas) == 4 and all(abs(x - 1) < 1e-2 for x in sigmas) and min(raw) > 5, (sigmas, raw)
+    disc.eval()
+    other = BoxDiscriminator(3, hidden=16, spectral_norm=True)
+    other.load_state_dict(disc.state_dict())
+    assert torch.equal(other.eval()(boxes, mask), disc(boxes, mask))
+
 def test_poisoned_ground_truth_leaves_tta_unchanged():
     cfg = _config(params="norm", steps=2)
     net, disc, box = _nets(cfg)

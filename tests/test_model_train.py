@@ -277,6 +277,15 @@ def test_training_with_the_discriminator_and_eval_with_tta(store, tmp_path):
     r = CliRunner().invoke(main, ["eval", str(tmp_path / "runs" / "plugin"), str(store), "--at", "v1", "--tta",
                                   "--set", "tta.steps=1", "--out", str(tmp_path / "plug")])
     assert r.exit_code == 0, r.output
+    # a spectrally normalised D trains, is saved and is loaded back for TTA
+    r = CliRunner().invoke(main, ["train", str(cfg), "--no-progress", "--set", "adv.weight=0.1", "--set",
+                                  "adv.spectral_norm=true", "--set", "name=sn"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, ["eval", str(tmp_path / "runs" / "sn"), str(store), "--at", "v1", "--tta",
+                                  "--set", "tta.steps=1", "--out", str(tmp_path / "sn-eval")])
+    assert r.exit_code == 0, r.output
+    assert "parametrizations" in " ".join(torch.load(tmp_path / "runs" / "sn" / "laptop" / "last" / "model.pt",
+                                                     weights_only=True)["disc"])
 
 
 def test_oracle_is_exact_on_clean_depth(store):

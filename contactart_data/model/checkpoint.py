@@ -122,7 +122,8 @@ def load_discriminator(path: str | os.PathLike) -> BoxDiscriminator:
     if "disc" not in state:
         raise CheckpointError(f"{p} holds no discriminator: train with --set adv.weight=... (recipes/model/)")
     config = config_from_dict(yaml.safe_load((p / "config.yaml").read_text()))
-    disc = BoxDiscriminator(int(state["num_slots"]), config.adv.hidden, config.adv.frame)
+    disc = BoxDiscriminator(int(state["num_slots"]), config.adv.hidden, config.adv.frame,
+                            config.adv.spectral_norm)
     disc.load_state_dict(state["disc"])
     disc.eval()
     for q in disc.parameters():

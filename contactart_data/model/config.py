@@ -154,6 +154,11 @@ class AdvConfig:
     hidden: int = 128
     lr: float = 1e-4                 # Adam for D
     d_steps: int = 1                 # D updates per estimator step (D's step sees detached estimates)
+    # Spectral normalisation of D's linear layers (Miyato et al. 2018): a 1-Lipschitz D whose gradient says more
+    # about the boxes than about its own sharp edges. Off by default (the runs of docs/results.md before
+    # 2026-12-22 had none): TTA there raised D's score of the estimates (0.27 -> 0.51, test, laptop seed 1)
+    # while R_err got worse (50.6 -> 51.9): the adaptation fooled D. On is the fix compared on val.
+    spectral_norm: bool = False
     # The plug-in check: a run folder of estimators trained without L_adv (its <category>/last); they stay
     # frozen and only D trains, on their boxes against the ground truth. null = train jointly (weight > 0).
     estimator: str | None = None

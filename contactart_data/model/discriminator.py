@@ -7,7 +7,7 @@ no architecture and no frame; ours:
 - **frame** (`adv.frame`): `camera` (the corners as they are, metres) or `object` (centred on the mean of the
   masked parts' centres and divided by their RMS corner distance from it: the layout without the object's
   place and size);
-- **architecture**: a shared MLP embeds each slot's 24 coordinates together with a one-hot slot id; a masked
+- **architecture** (`adv.spectral_norm`: each linear layer spectrally normalised): a shared MLP embeds each slot's 24 coordinates together with a one-hot slot id; a masked
   max and a masked mean over the slots feed an MLP to one score. Masked-out slots (absent, unseen) never enter
   the pooling, so D cannot tell real from fake by zeros in them.
 
@@ -39,14 +39,19 @@ def normalise_boxes(boxes: torch.Tensor, mask: torch.Tensor, frame: str) -> torc
 class BoxDiscriminator(nn.Module):
     """D(boxes (B, P, 8, 3), mask (B, P)) -> scores (B,): 1 for boxes that look like simulated ground truth."""
 
-    def __init__(self, num_slots: int, hidden: int = 128, frame: str = "object"):
+    def __init__(self, num_slots: int, hidden: int = 128, frame: str = "object", spectral_norm: bool = False):
         super().__init__()
         if frame not in FRAMES:
             raise ValueError(f"unknown frame {frame!r}; use one of {', '.join(FRAMES)}")
         self.num_slots, self.frame = num_slots, frame
-        self.embed = nn.Sequential(nn.Linear(24 + num_slots, hidden), nn.LeakyReLU(0.2),
-                                   nn.Linear(hidden, hidden), nn.LeakyReLU(0.2))
-        self.head = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.LeakyReLU(0.2), nn.Linear(hidden, 1))
+
+        def linear(c_in: int, c_out: int) -> nn.Module:
+            layer = nn.Linear(c_in, c_out)
+            return nn.utils.parametrizations.spectral_norm(layer) if spectral_norm else layer
+
+        self.embed = nn.Sequential(linear(24 + num_slots, hidden), nn.LeakyReLU(0.2),
+                                   linear(hidden, hidden), nn.LeakyReLU(0.2))
+        self.head = nn.Sequential(linear(2 * hidden, hidden), nn.LeakyReLU(0.2), linear(hidden, 1))
 
     def forward(self, boxes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         b, p = boxes.shape[:2]

@@ -132,7 +132,8 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
         if config.method != "contactart":
             raise ContactArtError("a discriminator needs method contactart (differentiable boxes)")
         torch.manual_seed(stable_seed("init-disc", t.seed))
-        disc = BoxDiscriminator(p, config.adv.hidden, config.adv.frame).to(device)
+        disc = BoxDiscriminator(p, config.adv.hidden, config.adv.frame,
+                                config.adv.spectral_norm).to(device)
         opt_d = torch.optim.Adam(disc.parameters(), lr=config.adv.lr, betas=(0.5, 0.999))
     if ckpt is not None:
         state = torch.load(ckpt / "model.pt", map_location=device, weights_only=True)
