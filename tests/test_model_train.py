@@ -27,7 +27,7 @@ from store_fixtures import set_stored_hand_model
 from contactart_data.cli import main
 from contactart_data.label import LabelOptions, label_contacts
 from contactart_data.model.checkpoint import load_checkpoint
-from contactart_data.model.config import load_config
+from contactart_data.model.config import ModelConfig, load_config
 from contactart_data.model.data import load_samples
 from contactart_data.model.estimator import build_net, pose_loss, predict
 from contactart_data.model.evaluate import evaluate, evaluate_oracle
@@ -76,6 +76,8 @@ def test_shipped_configs_load_and_share_the_budget():
     con = load_config(REPO / "recipes/model/contact.yaml")
     assert con.contact.head == "diffusion" and con.hand.chamfer == "two_way"
     assert con.data == est.data and con.net == est.net and con.train == est.train and con.loss == est.loss
+    # the recipe's TTA (chosen on val) is the package default, so the contact prior adapts the same way
+    assert est.tta == con.tta == ModelConfig().tta and est.tta.unit == "sequence"
     for head in ("affine", "regression"):
         other = load_config(REPO / "recipes/model/contact.yaml", [f"contact.head={head}"])
         assert other.contact.head == head and other.train == con.train and other.data == con.data

@@ -183,8 +183,10 @@ class TTAConfig:
 
     params: str = "norm"             # which estimator parameters move: all, heads, or norm (BatchNorm affine)
     steps: int = 5
-    lr: float = 1e-4                 # Adam
-    unit: str = "frame"              # adapt per frame, or per sequence (an episode-view's frames together)
+    # lr and unit chosen on val (docs/results.md, issue 15; recipes/model/estimator.yaml says why); checkpoints
+    # trained before 2026-12-22 carry the earlier defaults, lr 1e-4 per frame, in their config.yaml
+    lr: float = 1e-3                 # Adam
+    unit: str = "sequence"           # adapt per frame, or per sequence (an episode-view's frames together)
     reset: bool = True               # restore the weights before each unit
     grad_clip: float = 1.0           # gradient-norm clip of each step
 

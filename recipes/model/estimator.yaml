@@ -42,3 +42,13 @@ pose:
   box: category_mean          # canonical box of an unseen instance: the train split's mean NOCS box per slot
                               # (model-spec §1.4 option c; predicted_nocs = option a, compared in docs/results.md)
   robust_iters: 2             # ours: 2 trimmed refits of s, T at eval (residual > 3x median dropped)
+tta:                          # test-time adaptation by L_adv (paper Sec 4.4; `contactart eval --tta`): all ours,
+                              # chosen on val (docs/results.md, issue 15): laptop and safe seed 0 both had their
+                              # lowest val R_err w/ TTA with these, of lr 1e-4/1e-3/3e-3 per frame, 10 steps,
+                              # heads or all parameters, and per sequence
+  params: norm                # BatchNorm affine only: heads or all let TTA fool D (val R_err 61 -> 73 and 62)
+  steps: 5
+  lr: 0.001
+  unit: sequence              # one adaptation per episode-view's frames: laptop val R_err 61.1 -> 53.3 (per frame
+                              # at lr 1e-3: -> 56.7), and D lifted less (0.39 -> 0.48, per frame -> 0.67)
+  reset: true
