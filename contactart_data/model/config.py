@@ -154,10 +154,11 @@ class AdvConfig:
     hidden: int = 128
     lr: float = 1e-4                 # Adam for D
     d_steps: int = 1                 # D updates per estimator step (D's step sees detached estimates)
-    # Spectral normalisation of D's linear layers (Miyato et al. 2018): a 1-Lipschitz D whose gradient says more
-    # about the boxes than about its own sharp edges. Off by default (the runs of docs/results.md before
-    # 2026-12-22 had none): TTA there raised D's score of the estimates (0.27 -> 0.51, test, laptop seed 1)
-    # while R_err got worse (50.6 -> 51.9): the adaptation fooled D. On is the fix compared on val.
+    # Spectral normalisation of D's linear layers (Miyato et al. 2018): a 1-Lipschitz D, harder for TTA to fool
+    # (per-frame TTA lifted D's score of the estimates 0.27 -> 0.51 with R_err worse, 50.6 -> 51.9, laptop seed
+    # 1 test, without it). Measured (docs/results.md, laptop): val seed 0 R_err w/ TTA 52.8 with, 53.3 without,
+    # within noise; test seeds 0-1, TTA lowers R_err 18.7% with, 6.9% without. Off by default until more seeds
+    # decide it on val (and checkpoints saved without the key must keep loading as they were saved).
     spectral_norm: bool = False
     # The plug-in check: a run folder of estimators trained without L_adv (its <category>/last); they stay
     # frozen and only D trains, on their boxes against the ground truth. null = train jointly (weight > 0).
