@@ -1,0 +1,80 @@
+"""How well a checkpoint's discriminator D tells its estimator's boxes from the truth, and whether its score
+follows the pose error (docs/results.md, issue 15: "Why TTA fails where it fails").
+
+    python tools/d_score_vs_error.py CHECKPOINT DATASET --category laptop [--split val] [--at v1]
+
+Prints D's score (1: looks like ground truth, 0: looks estimated) of the true boxes, of the true poses with the
+category-mean box (what the estimator's boxes are built from), and of the estimator's boxes with the true
+and with the predicted mask (TTA's); then the Spearman correlation between D's score of a frame's estimate
+and the frame's mean rotation error, and D's mean score by error band. One thread, a few seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+
+from contactart_data.model.checkpoint import load_checkpoint, load_discriminator, resolve_checkpoint  # noqa: E402
+from contactart_data.model.data import load_samples  # noqa: E402
+from contactart_data.model.estimator import differentiable_boxes, predicted_visible  # noqa: E402
+from contactart_data.model.evaluate import slot_point_counts  # noqa: E402
+from contactart_data.model.geometry import posed_boxes, rot6d_to_matrix  # noqa: E402
+from contactart_data.model.metrics import MIN_POINTS  # noqa: E402
+
+
+def _rank(x: torch.Tensor) -> torch.Tensor:
+    return x.argsort().argsort().double()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("checkpoint")
+    ap.add_argument("dataset")
+    ap.add_argument("--category", required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--at", default=None, help="dataset version (tag, branch or snapshot)")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    ck = resolve_checkpoint(args.checkpoint)
+    net, mean_box, cfg, _ = load_checkpoint(ck)
+    disc = load_discriminator(ck)
+    net.eval()
+    s = load_samples(args.dataset, args.category, args.split, version=args.at, depth=cfg.data.depth,
+                     points=cfg.data.points, threshold=cfg.data.threshold)
+    b = s.batch(range(len(s)))
+    with torch.no_grad():
+        out = net(b["points"])
+        fake = differentiable_boxes(out, b["points"], mean_box)
+        mask_gt = b["slot_valid"] & (slot_point_counts(b) >= MIN_POINTS)
+        mask_pred = predicted_visible(out, b["n_valid"], MIN_POINTS)
+        mean_posed = posed_boxes(mean_box.expand(len(s), -1, -1, -1), b["part_rot"], b["part_nocs_scale"],
+                                 b["part_nocs_trans"])
+        rows = {"true boxes": disc(b["boxes"], mask_gt),
+                "true poses, category-mean box": disc(mean_posed, mask_gt),
+                "estimates, true mask": disc(fake, mask_gt),
+                "estimates, predicted mask (TTA's)": disc(fake, mask_pred)}
+    print(f"{args.category} {args.split}: {len(s)} clouds, D of {ck}")
+    for name, v in rows.items():
+        print(f"  {name:36s} mean {float(v.mean()):.3f}  median {float(v.median()):.3f}")
+    rot = rot6d_to_matrix(out["rot6d"])
+    cos = ((torch.einsum("bpji,bpjk->bpik", rot, b["part_rot"]).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2)
+    err = torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))
+    m = mask_gt.double()
+    frame_err = (err * m).sum(1) / m.sum(1).clamp_min(1)
+    score = rows["estimates, predicted mask (TTA's)"].double()
+    ok = m.sum(1) > 0
+    rho = float(torch.corrcoef(torch.stack([_rank(score[ok]), _rank(frame_err[ok])]))[0, 1])
+    print(f"  Spearman(D score of the estimate, frame R_err) = {rho:.3f} over {int(ok.sum())} frames")
+    for lo, hi in ((0, 20), (20, 45), (45, 90), (90, 181)):
+        sel = ok & (frame_err >= lo) & (frame_err < hi)
+        mean = f"{float(score[sel].mean()):.3f}" if sel.any() else "-"
+        print(f"  frame R_err in [{lo}, {hi})°: {int(sel.sum()):4d} frames, D's score {mean}")
+
+
+if __name__ == "__main__":
+    main()
