@@ -22,9 +22,9 @@ import torch  # noqa: E402
 from contactart_data.model.checkpoint import load_checkpoint, load_discriminator, resolve_checkpoint  # noqa: E402
 from contactart_data.model.data import load_samples  # noqa: E402
 from contactart_data.model.estimator import differentiable_boxes, predicted_visible  # noqa: E402
-from contactart_data.model.evaluate import slot_point_counts  # noqa: E402
+from contactart_data.model.evaluate import true_slot_mask  # noqa: E402
 from contactart_data.model.geometry import posed_boxes, rot6d_to_matrix  # noqa: E402
-from contactart_data.model.metrics import MIN_POINTS  # noqa: E402
+from contactart_data.model.metrics import MIN_POINTS, rotation_error_deg  # noqa: E402
 
 
 def _rank(x: torch.Tensor) -> torch.Tensor:
@@ -50,7 +50,7 @@ def main() -> None:
     with torch.no_grad():
         out = net(b["points"])
         fake = differentiable_boxes(out, b["points"], mean_box)
-        mask_gt = b["slot_valid"] & (slot_point_counts(b) >= MIN_POINTS)
+        mask_gt = true_slot_mask(b)
         mask_pred = predicted_visible(out, b["n_valid"], MIN_POINTS)
         mean_posed = posed_boxes(mean_box.expand(len(s), -1, -1, -1), b["part_rot"], b["part_nocs_scale"],
                                  b["part_nocs_trans"])
@@ -61,9 +61,8 @@ def main() -> None:
     print(f"{args.category} {args.split}: {len(s)} clouds, D of {ck}")
     for name, v in rows.items():
         print(f"  {name:36s} mean {float(v.mean()):.3f}  median {float(v.median()):.3f}")
-    rot = rot6d_to_matrix(out["rot6d"])
-    cos = ((torch.einsum("bpji,bpjk->bpik", rot, b["part_rot"]).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2)
-    err = torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))
+    err = torch.from_numpy(rotation_error_deg(rot6d_to_matrix(out["rot6d"]).double().numpy(),
+                                              b["part_rot"].double().numpy()))
     m = mask_gt.double()
     frame_err = (err * m).sum(1) / m.sum(1).clamp_min(1)
     score = rows["estimates, predicted mask (TTA's)"].double()

@@ -7,9 +7,10 @@ no architecture and no frame; ours:
 - **frame** (`adv.frame`): `camera` (the corners as they are, metres) or `object` (centred on the mean of the
   masked parts' centres and divided by their RMS corner distance from it: the layout without the object's
   place and size);
-- **architecture** (`adv.spectral_norm`: each linear layer spectrally normalised): a shared MLP embeds each slot's 24 coordinates together with a one-hot slot id; a masked
-  max and a masked mean over the slots feed an MLP to one score. Masked-out slots (absent, unseen) never enter
-  the pooling, so D cannot tell real from fake by zeros in them.
+- **architecture** (`adv.spectral_norm`: each linear layer spectrally normalised): a shared MLP embeds each
+  slot's 24 coordinates together with a one-hot slot id; a masked max and a masked mean over the slots feed an
+  MLP to one score. Masked-out slots (absent, unseen) never enter the pooling, so D cannot tell real from fake
+  by zeros in them.
 
 Shapes: B frames, P slots.
 """

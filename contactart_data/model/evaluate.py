@@ -57,6 +57,12 @@ def slot_point_counts(batch: dict[str, torch.Tensor]) -> torch.Tensor:
     return slot_members(batch["seg_slot"], batch["slot_valid"].shape[1], batch["n_valid"]).sum(-1)
 
 
+def true_slot_mask(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(B, P) bool: the slots D judges in the ground truth, the instance's slots seen in >= MIN_POINTS of the
+    valid points (its training mask; the true boxes' score in `eval --tta`)."""
+    return batch["slot_valid"] & (slot_point_counts(batch) >= MIN_POINTS)
+
+
 def _pairs(res: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
     """Per-(frame, slot) errors of the slots seen in >= MIN_POINTS points, with the slot index of each pair;
     `few_points` counts the visible slots left out."""
@@ -147,7 +153,7 @@ def evaluate_samples_tta(net: PartPoseNet, disc: Any, mean_box: torch.Tensor, co
         res = tta_predict(net, disc, inputs, mean_box, config, units=units, generator=gen, scores=scores)
         chunks.append(_pairs(res, b))
         with torch.no_grad():     # the evaluation's own ground truth: what D scores as real (its training target 1)
-            real += disc.eval()(b["boxes"], b["slot_valid"] & (slot_point_counts(b) >= MIN_POINTS)).tolist()
+            real += disc.eval()(b["boxes"], true_slot_mask(b)).tolist()
     seconds = (time.time() - started - scores.get("seconds", 0.0)) / max(len(samples), 1)
     out = _report(samples.category, _concat(chunks), None)
     out["tta_seconds_per_frame"] = seconds    # the adaptation and prediction, without the D-score passes

@@ -27,8 +27,7 @@ from contactart_data.model.config import CONTACT_SAMPLING, ModelConfig, config_f
 from contactart_data.model.data import Samples, load_samples, mean_nocs_box, true_contacts
 from contactart_data.model.discriminator import BoxDiscriminator, adv_loss, d_loss
 from contactart_data.model.estimator import build_net, count_parameters, differentiable_boxes, pose_loss
-from contactart_data.model.evaluate import evaluate_samples, slot_point_counts, valid_points
-from contactart_data.model.metrics import MIN_POINTS
+from contactart_data.model.evaluate import evaluate_samples, true_slot_mask, valid_points
 
 
 def batch_indices(n: int, batch_size: int, step: int, seed: int) -> torch.Tensor:
@@ -184,7 +183,7 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
                 parts["total"] = float(loss.detach())
             if disc is not None:                          # frozen: no parameter of `out` takes a gradient
                 fake = differentiable_boxes(out, batch["points"], box_on_device)
-                mask = batch["slot_valid"] & (slot_point_counts(batch) >= MIN_POINTS)
+                mask = true_slot_mask(batch)
             if disc is not None and not frozen:
                 l_adv = adv_loss(disc(fake, mask))
                 loss = loss + config.adv.weight * l_adv

@@ -89,31 +89,30 @@ def tta_predict(net: PartPoseNet, disc: BoxDiscriminator, batch: dict[str, torch
     """Predictions after TTA for every sample of `batch` (only INPUT_KEYS are read): each unit (a list of
     sample indices; default one per sample) is adapted, predicted and, with `tta.reset`, undone. With
     `scores` (a dict), D's score of each sample before and after its unit's adaptation is appended to
-    scores["before"] and scores["after"] (`d_scores`; two more forward passes a unit, their time added to scores["seconds"]), to tell whether TTA moved
-    the estimates towards what D accepts."""
+    scores["before"] and scores["after"] (`d_scores`: two more forward passes a unit, their time added to
+    scores["seconds"]), to tell whether TTA moved the estimates towards what D accepts."""
     tta = config.tta
     points, n_valid = batch["points"], batch["n_valid"]
     units = units if units is not None else [[i] for i in range(len(points))]
     start = copy.deepcopy(net.state_dict())
     parts: list[tuple[list[int], dict[str, torch.Tensor]]] = []
-    scoring = 0.0
+
+    def score(key: str, idx: torch.Tensor) -> None:
+        if scores is not None:
+            t0 = time.perf_counter()
+            scores.setdefault(key, []).extend(d_scores(net, disc, points[idx], n_valid[idx], mean_box).tolist())
+            # so that a TTA time can leave the scoring out
+            scores["seconds"] = scores.get("seconds", 0.0) + time.perf_counter() - t0
+
     for unit in units:
         idx = torch.tensor(unit, dtype=torch.long)
         if tta.reset:
             net.load_state_dict(start)
-        if scores is not None:
-            t0 = time.perf_counter()
-            scores.setdefault("before", []).extend(d_scores(net, disc, points[idx], n_valid[idx], mean_box).tolist())
-            scoring += time.perf_counter() - t0
+        score("before", idx)
         adapt(net, disc, points[idx], n_valid[idx], mean_box, tta)
-        if scores is not None:
-            t0 = time.perf_counter()
-            scores.setdefault("after", []).extend(d_scores(net, disc, points[idx], n_valid[idx], mean_box).tolist())
-            scoring += time.perf_counter() - t0
+        score("after", idx)
         parts.append((unit, predict(net, points[idx], mean_box, config, generator=generator)))
     net.load_state_dict(start)
-    if scores is not None:
-        scores["seconds"] = scores.get("seconds", 0.0) + scoring  # so that a TTA time can leave the scoring out
     out: dict[str, torch.Tensor] = {}
     order = torch.tensor([i for unit, _ in parts for i in unit], dtype=torch.long)
     for k in parts[0][1]:
