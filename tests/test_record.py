@@ -72,20 +72,32 @@ def _rates(episodes) -> dict:
         "pass": len(passed) / len(episodes),
         "opened": min((_opening(ep) for ep in passed), default=0.0),
         "contact": min(contact, default=0.0),
+        "contact_mean": float(np.mean(contact)) if contact else 0.0,
+        "contact_se": float(np.std(contact, ddof=1) / np.sqrt(len(contact))) if len(contact) > 1 else 0.0,
     }
 
 
 @pytest.mark.parametrize("category", ["laptop", "drawer", "safe", "microwave", "trashcan"])
 def test_scripted_success_per_category(category, hand_model, tmp_path):
-    episodes = []
-    for index in range(6):
-        folder = generate_instance(category, index, tmp_path)
-        episodes.append(record_episode(folder, load_asset_meta(folder), hand_model, 1000 + index))
-    rates = _rates(episodes)
-    print(f"{category}: {rates}")
+    """The narrow operator (every dataset before issue 16) against fixed thresholds, then the wide operator on the
+    same instances and seeds against the same pass and opening thresholds, and against the narrow one's contact
+    share: its grasps vary more, but must not hold on worse than the narrow one's mean share by more than two
+    standard errors. (Not the narrow one's per-episode >= 0.3: on the trashcan's lid bar both varieties have
+    episodes that lose the hook mid-lift, narrow 0.06 and wide 0.11 at worst over seeds 1000-1005 and
+    3000-3005, 10/12 passing each, mean shares 0.65 and 0.59; the fixed seeds here hit one only for wide.)"""
+    folders = [generate_instance(category, index, tmp_path) for index in range(6)]
+    episodes = {v: [record_episode(f, load_asset_meta(f), hand_model, 1000 + i, variety=v)
+                    for i, f in enumerate(folders)] for v in ("narrow", "wide")}
+    rates, wide = _rates(episodes["narrow"]), _rates(episodes["wide"])
+    print(f"{category}: narrow {rates}, wide {wide}")
     assert rates["pass"] >= 0.8, rates  # at least 80% of scripted episodes pass QA
     assert rates["opened"] >= 0.5, rates  # every passing episode opens its target to half its range
     assert rates["contact"] >= 0.3, rates  # hand-object contacts in at least 30% of frames after the grasp
+    assert wide["pass"] >= 0.8, wide
+    assert wide["opened"] >= 0.5, wide
+    # Not worse beyond noise: 6 episodes a variety leave a standard error of ~0.1 on a mean share.
+    se = np.hypot(rates["contact_se"], wide["contact_se"])
+    assert wide["contact_mean"] >= rates["contact_mean"] - 2 * se, (wide, rates)
 
 
 @pytest.mark.parametrize(
@@ -104,6 +116,75 @@ def test_scripted_on_partnet_objects(object_id, category, partnet_dir, hand_mode
     assert rates["pass"] >= 0.8, rates
     assert rates["opened"] >= 0.5, rates
     assert rates["contact"] >= 0.3, rates
+
+
+def test_wide_variety_params_and_geometry(drawer, hand_model):
+    """The wide operator draws what the narrow one keeps fixed, and its operator applies each as documented:
+    the grasp point moves along the bar by offset x bar length, the hand turns by roll about the approach, the
+    finger flexion scales; the narrow operator's attributes carry none of the wide fields."""
+    import torch
+
+    from contactart_data.conventions.frames import axis_angle_to_matrix
+    from contactart_data.hand.layer import HandLayer
+    from contactart_data.record import scripted
+
+    folder, meta = drawer
+    narrow = scripted.sample_params(meta, np.random.default_rng(3), folder)
+    assert narrow.variety == "narrow" and not set(scripted.WIDE_FIELDS) & set(narrow.as_dict())
+    wide = [scripted.sample_params(meta, np.random.default_rng(s), folder, "wide") for s in range(40)]
+    assert all(w.as_dict()["variety"] == "wide" for w in wide)
+    offsets = np.array([w.grasp_offset for w in wide])
+    rolls = np.degrees([w.wrist_roll for w in wide])
+    assert np.abs(offsets).max() <= 0.35 and offsets.std() > 0.1, offsets
+    assert np.abs(rolls).max() <= 20 and rolls.std() > 5, rolls
+    with pytest.raises(ValueError, match="unknown variety 'odd'"):
+        scripted.sample_params(meta, np.random.default_rng(0), folder, "odd")
+    # The operator built from one draw with one wide field at a time set: each moves what it documents.
+    layer = HandLayer(hand_model, dtype=torch.float64)
+
+    def keypoints(pose, trans):
+        out = layer(torch.tensor(pose[None]), trans=torch.tensor(trans[None]), return_vertices=False)
+        return out.keypoints[0].numpy()
+
+    rest_wrist = layer(torch.zeros(1, 48, dtype=torch.float64), return_vertices=False).joints[0, 0].numpy()
+    base = scripted.ScriptedParams(**{**wide[0].__dict__, "grasp_offset": 0.0, "wrist_roll": 0.0,
+                                      "wrist_pitch": 0.0, "finger_flex": 1.0})
+
+    def operator(**change):
+        return scripted.ScriptedOperator(meta, scripted.ScriptedParams(**{**base.__dict__, **change}), keypoints,
+                                         rest_wrist)
+
+    op0 = operator()
+    target = next(p for p in meta["parts"] if p["link"] == base.target_link)["interaction_target"]
+    extents, approach = np.asarray(target["extents"]), np.asarray(target["approach"])
+    bar = np.eye(3)[int(np.argmax(extents * (1 - np.abs(approach))))]
+    moved = operator(grasp_offset=0.3).grasp_trans - op0.grasp_trans
+    np.testing.assert_allclose(moved, bar * 0.3 * float(extents @ bar), atol=1e-9)
+    rolled = operator(wrist_roll=0.25)
+    np.testing.assert_allclose(rolled.rotation @ op0.rotation.T, axis_angle_to_matrix(approach, 0.25), atol=1e-9)
+    flex = operator(finger_flex=0.8).finger_pose(1.0)
+    assert np.linalg.norm(flex) < np.linalg.norm(op0.finger_pose(1.0))  # less curl: smaller angles
+    with pytest.raises(ContactArtError, match="unknown variety='odd'"):
+        RecordOptions(variety="odd").check()
+    with pytest.raises(ContactArtError, match="scripted operator's"):
+        RecordOptions(variety="wide", operator="trajectory", input="t.npz").check()
+
+
+def test_wide_episodes_sit_beside_narrow_ones(tmp_path):
+    """One store holds both varieties: a wide episode has its own id and seed, and records its variety."""
+    path = tmp_path / "ds"
+    record_dataset(path, "laptop", RecordOptions(episodes_per_instance=1, keep_failed=True), instances=[0],
+                   progress=False)
+    summary = record_dataset(path, "laptop", RecordOptions(episodes_per_instance=1, keep_failed=True,
+                                                           variety="wide"), instances=[0], progress=False)
+    assert (summary.skipped, summary.written) == (0, 1)
+    ds = Dataset.open(path)
+    ids = sorted(ds.episode_ids())
+    assert len(ids) == 2 and ids[1].endswith("-scripted-wide-e000") and ids[0].endswith("-scripted-e000"), ids
+    ops = [ds.episode(e).attrs["operator"] for e in ids]
+    assert "variety" not in ops[0] and ops[1]["variety"] == "wide", ops
+    assert ops[0]["approach_time"] != ops[1]["approach_time"]
+    validate(path)  # the episode schema knows the variety
 
 
 def _planted(meta, hand_model, folder, poses, trans, target=None):

@@ -7,6 +7,7 @@ from rich.console import Console
 from rich.table import Table
 
 from contactart_data.conventions.categories import CATEGORIES
+from contactart_data.record.scripted import VARIETIES
 from contactart_data.record.stage import OPERATORS, RecordOptions, parse_indices, record_dataset
 from contactart_data.scale.cli_options import ray_option, ray_options
 
@@ -33,15 +34,18 @@ _D = RecordOptions()  # the defaults
               help="Store episodes that fail QA (flagged) instead of rejecting them.")
 @click.option("--max-attempts", default=_D.max_attempts, show_default=True, type=click.IntRange(min=1),
               help="Tries per episode (next seed each time) before it counts as rejected.")
+@click.option("--variety", default=_D.variety, show_default=True, type=click.Choice(VARIETIES),
+              help="The scripted operator's variety: wide also varies the grasp point, wrist and fingers.")
 @ray_option
 def record(dataset, category, instances, episodes_per_instance, operator, input_path, assets_dir, seed, fps,
-           sim_hz, workers, keep_failed, max_attempts, ray_address) -> None:
+           sim_hz, workers, keep_failed, max_attempts, variety, ray_address) -> None:
     """Record simulated hand-object episodes into DATASET (created if missing). Re-running resumes.
 
     \b
     Examples:
       contactart record data/demo --category laptop --instances 0-1 --episodes-per-instance 2
       contactart record data/demo --category drawer --workers 2 --keep-failed
+      contactart record data/wide --category laptop --variety wide
       contactart record data/demo --category microwave --operator trajectory --input wave.npz
       contactart record data/demo --category microwave --operator video --input hand.mp4 --instances 0
       contactart record data/pm --category laptop --assets assets/partnet
@@ -52,6 +56,7 @@ def record(dataset, category, instances, episodes_per_instance, operator, input_
     options = RecordOptions(
         episodes_per_instance=episodes_per_instance, operator=operator, input=input_path, seed=seed, fps=fps,
         sim_hz=sim_hz, workers=workers, keep_failed=keep_failed, max_attempts=max_attempts,
+        variety=variety,
     )
     summary = record_dataset(dataset, category, options, instances=parse_indices(instances), assets_dir=assets_dir,
                              ray=ray_options(ray_address))

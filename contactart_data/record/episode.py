@@ -63,10 +63,12 @@ def record_episode(
     scripted_params: ScriptedParams | None = None,
     operator_attrs: dict | None = None,
     sample_seed: int | None = None,
+    variety: str = "narrow",
 ) -> RecordedEpisode:
     """Simulate one episode and return what was recorded, with its QA verdict; `sample_seed`: the seed of the
     instance's surface samples in the store the episode goes to (contact.surface_sample_seed; default: a
-    store of the current schema), which the physics/label agreement gate uses."""
+    store of the current schema), which the physics/label agreement gate uses; `variety`: the scripted
+    operator's (record.scripted.sample_params), unused with `scripted_params`."""
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
     shape = np.zeros(10)
@@ -74,7 +76,7 @@ def record_episode(
         shape = np.asarray(trajectory.hand_shape, dtype=np.float64)
     params = None
     if operator == "scripted":
-        params = scripted_params if scripted_params is not None else sample_params(meta, rng, asset_dir)
+        params = scripted_params if scripted_params is not None else sample_params(meta, rng, asset_dir, variety)
     gains = PRESS_GAINS if params is not None and params.grasp == "press" else GRASP_GAINS
     scene = RecordScene(asset_dir, meta, hand_model, shape, sim_hz, gains=gains)
     qa_config = qa_config or qa.QAConfig()

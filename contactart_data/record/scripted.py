@@ -54,10 +54,26 @@ class ScriptedParams:
     hesitation: float  # s of pause inside the opening motion
     wrist_jitter: tuple[float, float, float]
     finger_side: float  # +1 / -1: which way the fingers point along the bar
+    # The "wide" operator's extra variety (issue 16; RecordOptions.variety). Their defaults are the narrow
+    # operator, which draws none of them, so recipes and seeds from before record the same episodes.
+    variety: str = "narrow"  # narrow | wide
+    grasp_offset: float = 0.0  # grasp point along the bar or edge, as a fraction of its length from the centre
+    wrist_roll: float = 0.0  # rad about the approach direction
+    wrist_pitch: float = 0.0  # rad about the bar: the fingers tilted up or down from the approach
+    finger_flex: float = 1.0  # scales the fingers' flexion (pre-shape and closed)
+    thumb_flex: float = 0.3  # the thumb's flexion before closing (rad per joint)
 
     def as_dict(self) -> dict:
-        """Plain values for JSON."""
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+        """Plain values for JSON; a narrow episode's attributes carry none of the wide fields (as before them)."""
+        out = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+        if self.variety == "narrow":
+            for k in WIDE_FIELDS:
+                out.pop(k)
+        return out
+
+
+WIDE_FIELDS = ("variety", "grasp_offset", "wrist_roll", "wrist_pitch", "finger_flex", "thumb_flex")
+VARIETIES = ("narrow", "wide")
 
 
 def movable_parts(meta: dict) -> list[dict]:
@@ -151,10 +167,17 @@ def handle_has_gap(asset_dir: Path, meta: dict, part: dict) -> bool:
     return bool((reachable & behind).any())
 
 
-def sample_params(meta: dict, rng: np.random.Generator, asset_dir: Path | None = None) -> ScriptedParams:
+def sample_params(meta: dict, rng: np.random.Generator, asset_dir: Path | None = None,
+                  variety: str = "narrow") -> ScriptedParams:
     """Sample the variety of one episode: target part, grasp, timing, opening, hesitation and wrist path.
 
-    With `asset_dir`, a handle with no finger gap behind it (see `handle_has_gap`) is pressed, not hooked."""
+    With `asset_dir`, a handle with no finger gap behind it (see `handle_has_gap`) is pressed, not hooked.
+    `variety="wide"` (issue 16: the narrow operator's grasps vary little across episodes, docs/results.md)
+    also draws where along the handle the hand grasps, the wrist's roll and pitch, the fingers' flexion and the
+    thumb's, and widens the ranges of the timing (speed) and of the opening; "narrow" draws exactly what it
+    always did, in the same order, so its episodes are unchanged."""
+    if variety not in VARIETIES:
+        raise ValueError(f"unknown variety {variety!r}; known: {', '.join(VARIETIES)}")
     parts = movable_parts(meta)
     if not parts:
         from contactart_data.errors import AssetError
@@ -166,6 +189,8 @@ def sample_params(meta: dict, rng: np.random.Generator, asset_dir: Path | None =
     grasp = "hook_under" if int(np.argmax(across)) != 2 else "hook_side"
     if asset_dir is not None and target["kind"] == "handle" and not handle_has_gap(asset_dir, meta, part):
         grasp = "press"
+    if variety == "wide":
+        return _sample_wide(part, grasp, rng)
     return ScriptedParams(
         target_link=part["link"],
         grasp=grasp,
@@ -178,6 +203,32 @@ def sample_params(meta: dict, rng: np.random.Generator, asset_dir: Path | None =
         hesitation=float(rng.uniform(0.0, 0.3)),
         wrist_jitter=tuple(float(x) for x in rng.uniform(-0.01, 0.01, 3)),
         finger_side=float(rng.choice([-1.0, 1.0])),
+    )
+
+
+def _sample_wide(part: dict, grasp: str, rng: np.random.Generator) -> ScriptedParams:
+    # Ranges: our choices, each the widest that keeps the grasp physically plausible for the operator's
+    # geometry (docs/record.md, "Variety"): the grasp point stays within the middle 70% of the bar or edge (past
+    # that a procedural bar's posts are in the way), roll and pitch within 20 and 10 degrees (a hook's fingers
+    # still curl across the bar: cos 20 deg = 0.94), flexion within +-20%, the motion 0.6x-1.5x as fast.
+    return ScriptedParams(
+        target_link=part["link"],
+        grasp=grasp,
+        approach_distance=float(rng.uniform(0.08, 0.22)),
+        approach_time=float(rng.uniform(0.6, 1.4)),
+        close_time=float(rng.uniform(0.3, 0.7)),
+        open_time=float(rng.uniform(1.3, 3.2)),
+        release_time=float(rng.uniform(0.3, 0.6)),
+        opening=float(rng.uniform(0.45, 0.95)),
+        hesitation=float(rng.uniform(0.0, 0.5)),
+        wrist_jitter=tuple(float(x) for x in rng.uniform(-0.01, 0.01, 3)),
+        finger_side=float(rng.choice([-1.0, 1.0])),
+        variety="wide",
+        grasp_offset=float(rng.uniform(-0.35, 0.35)),
+        wrist_roll=float(rng.uniform(-np.radians(20), np.radians(20))),
+        wrist_pitch=float(rng.uniform(-np.radians(10), np.radians(10))),
+        finger_flex=float(rng.uniform(0.8, 1.2)),
+        thumb_flex=float(rng.uniform(0.1, 0.6)),
     )
 
 
@@ -269,6 +320,14 @@ class ScriptedOperator:
             self._press_dir = curl
             # From 4 mm clear to 24 mm into the face: the compliant wrist and finger drives then press ~15 N.
             self._press_travel = 0.028
+        if params.grasp_offset:
+            # The wide operator grasps off the handle's centre, along it.
+            self.center = self.center + bar * params.grasp_offset * float(extents @ bar)
+        if params.wrist_roll or params.wrist_pitch:
+            # ... and with the hand rolled about the approach and pitched about the bar (the fingertips are then
+            # placed as below, from the turned hand).
+            turn = axis_angle_to_matrix(self.approach, params.wrist_roll) @ axis_angle_to_matrix(bar, params.wrist_pitch)
+            self.rotation = turn @ self.rotation
         pre_pose = np.zeros(48)
         pre_pose[3:] = self.finger_pose(0.0)
         tips = (keypoints_fn(pre_pose, np.zeros(3))[[8, 12, 16]] - self.rest_wrist) @ self.rotation.T
@@ -351,11 +410,11 @@ class ScriptedOperator:
         pre, full = (0.1, 0.9) if self._edge else (0.0, 1.0)
         if self._press:
             pre = full = 0.4  # a claw: the fingertip pads come down on the handle, the knuckles stay in front
-        flex = pre + (full - pre) * closure
+        flex = (pre + (full - pre) * closure) * self.params.finger_flex
         for j in _FINGERS:
             lo, hi = JOINT_LIMITS[j, 2]
             euler[j, 2] = np.clip(flex * (0.8 if j in (3, 6, 9, 12) else 1.0), lo, hi)
-        thumb = 0.3 if self._press else 0.3 + 0.3 * closure
+        thumb = self.params.thumb_flex if self._press else self.params.thumb_flex + 0.3 * closure
         for j in _THUMB:
             euler[j] = np.clip([0.2, 0.2, thumb], JOINT_LIMITS[j, :, 0], JOINT_LIMITS[j, :, 1])
         return _euler_to_aa(euler[1:])

@@ -18,6 +18,7 @@ from contactart_data.conventions.categories import check_category
 from contactart_data.conventions.seeds import stable_seed
 from contactart_data.errors import ContactArtError
 from contactart_data.record.episode import RecordedEpisode, record_episode
+from contactart_data.record.scripted import VARIETIES
 from contactart_data.record.trajectory import Trajectory, load_trajectory
 from contactart_data.scale import RayOptions, connect, run_units
 from contactart_data.store import SCHEMA_VERSION, Dataset, dataset_exists
@@ -61,6 +62,10 @@ class RecordOptions:
     workers: int = 1  # worker processes (spawn)
     keep_failed: bool = False  # store episodes that fail QA, flagged, instead of rejecting them
     max_attempts: int = 3  # tries per episode (next seed each time) before it counts as rejected
+    # The scripted operator's variety: "narrow" (the grasps of every dataset before issue 16) or "wide" (also the
+    # grasp point along the handle, wrist roll and pitch, finger and thumb flexion, wider speed and opening;
+    # record/scripted.py, docs/record.md "Variety"). A store may mix them; each episode records its own.
+    variety: str = "narrow"
 
     def check(self) -> RecordOptions:
         """Raise ContactArtError naming the first bad option; return self."""
@@ -74,6 +79,11 @@ class RecordOptions:
             raise ContactArtError(f"workers= must be >= 1, got {self.workers}")
         if self.max_attempts < 1:
             raise ContactArtError(f"max_attempts= must be >= 1, got {self.max_attempts}")
+        if self.variety not in VARIETIES:
+            raise ContactArtError(f"unknown variety={self.variety!r}; known: {', '.join(VARIETIES)}")
+        if self.variety != "narrow" and self.operator != "scripted":
+            raise ContactArtError(f"variety={self.variety!r} is the scripted operator's; operator={self.operator!r}"
+                                  " follows its input")
         if self.operator == "trajectory" and self.input is None:
             raise ContactArtError("operator='trajectory' needs input= (a .npz or .json trajectory file)")
         if self.operator == "video" and self.input is None:
@@ -96,6 +106,7 @@ class EpisodeTask:
     operator_attrs: dict | None = None
     hand_model: dict | None = None  # the dataset's hand-model identity (None: the active model)
     schema_version: int = SCHEMA_VERSION  # the store's: it picks the surface-sample seed the QA gate uses
+    variety: str = "narrow"  # the scripted operator's (RecordOptions.variety)
 
 
 @dataclass
@@ -132,7 +143,7 @@ def run_task(task: EpisodeTask) -> tuple[RecordedEpisode, int, Counter]:
         episode = record_episode(
             Path(task.asset_dir), meta, model, task.seed + attempt, operator=task.operator,
             trajectory=task.trajectory, fps=task.fps, sim_hz=task.sim_hz, operator_attrs=task.operator_attrs,
-            sample_seed=surface_sample_seed(meta["id"], task.schema_version),
+            sample_seed=surface_sample_seed(meta["id"], task.schema_version), variety=task.variety,
         )
         episode.attrs["attempt"] = attempt
         if not episode.reasons:
@@ -201,15 +212,17 @@ def record_dataset(
 
                 trajectory, report = video_trajectory(o.input, meta, VideoOptions(fps=o.fps), hand_model=model)
                 operator_attrs = {"type": "video", **video_input_attrs(o.input), **report.as_dict()}
+            # A wide episode has its own id and seed, so one store can hold both varieties side by side.
+            kind = o.operator if o.variety == "narrow" else f"{o.operator}-{o.variety}"
             for k in range(o.episodes_per_instance):
-                eid = f"{asset_id}-{o.operator}-e{k:03d}"
+                eid = f"{asset_id}-{kind}-e{k:03d}"
                 if ds.has_episode(eid):
                     summary.skipped += 1
                     continue
-                task = EpisodeTask(eid, str(folder), stable_seed(o.seed, asset_id, o.operator, k),
+                task = EpisodeTask(eid, str(folder), stable_seed(o.seed, asset_id, kind, k),
                                    o.operator if o.operator == "scripted" else "trajectory", o.fps, o.sim_hz,
                                    o.max_attempts, trajectory, operator_attrs, identity,
-                                   int(ds.attrs.get("schema_version", SCHEMA_VERSION)))
+                                   int(ds.attrs.get("schema_version", SCHEMA_VERSION)), o.variety)
                 tasks.append((task, asset_id, folder, meta))
         summary.planned = len(tasks) + summary.skipped
         _run(ds, tasks, summary, o.workers, o.keep_failed, progress, ray)
