@@ -282,7 +282,9 @@ class HandConfig:
     lr: float = 0.005                # Adam, rotations (6D) and finger angles (rad)
     # m: about how far one step moves the hand. With the true contacts of a 256-point laptop store (66 frames,
     # init 64.6 mm) two_way gave MPJPE 53.2 / 53.9 / 57.0 mm at 5e-5 / 1e-4 / 3e-4 (lr 0.005; 1e-3: 70.5):
-    # free translation lets Eq 9's hand -> contacts term pull the whole hand onto the contact patch.
+    # free translation lets Eq 9's hand -> contacts term pull the whole hand onto the contact patch. That store
+    # shares an instance with train5's test split; re-chosen on train5 laptop val (139 contact frames, init 64.3
+    # mm; tools/hand_lr_val.py): 49.6 / 49.3 / 50.7 / 53.6 mm at 5e-5 / 1e-4 / 2e-4 / 3e-4, the same choice.
     lr_trans: float = 1e-4
     chamfer: str = "two_way"         # two_way = the paper's Eq 9; points_to_hand = only its contact -> hand term
     margin: float = 0.0              # m: a contact point costs max(0, distance - margin) (0 = Eq 9 as written)
