@@ -72,10 +72,6 @@ class ScriptedParams:
         return out
 
 
-WIDE_FIELDS = ("variety", "grasp_offset", "wrist_roll", "wrist_pitch", "finger_flex", "thumb_flex")
-VARIETIES = ("narrow", "wide")
-
-
 def movable_parts(meta: dict) -> list[dict]:
     """Parts with a movable joint and an interaction target."""
     return [
@@ -189,47 +185,34 @@ def sample_params(meta: dict, rng: np.random.Generator, asset_dir: Path | None =
     grasp = "hook_under" if int(np.argmax(across)) != 2 else "hook_side"
     if asset_dir is not None and target["kind"] == "handle" and not handle_has_gap(asset_dir, meta, part):
         grasp = "press"
+    draws = {k: float(rng.uniform(*r)) for k, r in _RANGES[variety].items()}
+    draws["wrist_jitter"] = tuple(float(x) for x in rng.uniform(-0.01, 0.01, 3))
+    draws["finger_side"] = float(rng.choice([-1.0, 1.0]))
     if variety == "wide":
-        return _sample_wide(part, grasp, rng)
-    return ScriptedParams(
-        target_link=part["link"],
-        grasp=grasp,
-        approach_distance=float(rng.uniform(0.10, 0.18)),
-        approach_time=float(rng.uniform(0.8, 1.2)),
-        close_time=float(rng.uniform(0.4, 0.6)),
-        open_time=float(rng.uniform(1.6, 2.4)),
-        release_time=float(rng.uniform(0.3, 0.5)),
-        opening=float(rng.uniform(0.6, 0.9)),
-        hesitation=float(rng.uniform(0.0, 0.3)),
-        wrist_jitter=tuple(float(x) for x in rng.uniform(-0.01, 0.01, 3)),
-        finger_side=float(rng.choice([-1.0, 1.0])),
-    )
+        draws["variety"] = "wide"
+        draws.update({k: float(rng.uniform(*r)) for k, r in _WIDE_EXTRA.items()})
+    return ScriptedParams(target_link=part["link"], grasp=grasp, **draws)
 
 
-def _sample_wide(part: dict, grasp: str, rng: np.random.Generator) -> ScriptedParams:
-    # Ranges: our choices, each the widest that keeps the grasp physically plausible for the operator's
-    # geometry (docs/record.md, "Variety"): the grasp point stays within the middle 70% of the bar or edge (past
-    # that a procedural bar's posts are in the way), roll and pitch within 20 and 10 degrees (a hook's fingers
-    # still curl across the bar: cos 20 deg = 0.94), flexion within +-20%, the motion 0.6x-1.5x as fast.
-    return ScriptedParams(
-        target_link=part["link"],
-        grasp=grasp,
-        approach_distance=float(rng.uniform(0.08, 0.22)),
-        approach_time=float(rng.uniform(0.6, 1.4)),
-        close_time=float(rng.uniform(0.3, 0.7)),
-        open_time=float(rng.uniform(1.3, 3.2)),
-        release_time=float(rng.uniform(0.3, 0.6)),
-        opening=float(rng.uniform(0.45, 0.95)),
-        hesitation=float(rng.uniform(0.0, 0.5)),
-        wrist_jitter=tuple(float(x) for x in rng.uniform(-0.01, 0.01, 3)),
-        finger_side=float(rng.choice([-1.0, 1.0])),
-        variety="wide",
-        grasp_offset=float(rng.uniform(-0.35, 0.35)),
-        wrist_roll=float(rng.uniform(-np.radians(20), np.radians(20))),
-        wrist_pitch=float(rng.uniform(-np.radians(10), np.radians(10))),
-        finger_flex=float(rng.uniform(0.8, 1.2)),
-        thumb_flex=float(rng.uniform(0.1, 0.6)),
-    )
+# The uniform ranges each variety draws, in the order drawn (narrow's order and ranges are those of every dataset
+# before issue 16). Wide's are our choices, each the widest that kept the grasps physically plausible for the
+# operator's geometry (docs/record.md, "Variety"): the motion 0.6x-1.5x as fast, the opening and the approach
+# wider; then its extra draws: the grasp point within the middle 70% of the bar or edge (past that a procedural
+# bar's posts are in the way), roll and pitch within 20 and 10 degrees (a hook's fingers still curl across the
+# bar: cos 20 deg = 0.94), flexion within +-20%.
+_RANGES = {
+    "narrow": {"approach_distance": (0.10, 0.18), "approach_time": (0.8, 1.2), "close_time": (0.4, 0.6),
+               "open_time": (1.6, 2.4), "release_time": (0.3, 0.5), "opening": (0.6, 0.9),
+               "hesitation": (0.0, 0.3)},
+    "wide": {"approach_distance": (0.08, 0.22), "approach_time": (0.6, 1.4), "close_time": (0.3, 0.7),
+             "open_time": (1.3, 3.2), "release_time": (0.3, 0.6), "opening": (0.45, 0.95),
+             "hesitation": (0.0, 0.5)},
+}
+_WIDE_EXTRA = {"grasp_offset": (-0.35, 0.35), "wrist_roll": (-np.radians(20), np.radians(20)),
+               "wrist_pitch": (-np.radians(10), np.radians(10)), "finger_flex": (0.8, 1.2),
+               "thumb_flex": (0.1, 0.6)}
+VARIETIES = tuple(_RANGES)
+WIDE_FIELDS = ("variety", *_WIDE_EXTRA)  # what narrow episodes' attributes leave out
 
 
 class ScriptedOperator:
