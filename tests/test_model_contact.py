@@ -4,6 +4,7 @@ All in seconds; the refinement on real frames is in tests/test_model_train.py (i
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -18,7 +19,7 @@ from contactart_data.model.contact import (
     noise_schedule,
     q_sample,
 )
-from contactart_data.model.hand_refine import chamfer, procrustes_align, refine_hands
+from contactart_data.model.hand_refine import chamfer, free_space, pose_hands, procrustes_align, refine_hands
 
 
 @pytest.mark.parametrize("kind", ["linear", "cosine"])
@@ -135,6 +136,44 @@ def test_chamfer_matches_brute_force():
         to_v = np.mean([min(np.linalg.norm(cj - vi) for vi in v) for cj in c])
         assert got[b].item() == pytest.approx(to_c + to_v, rel=1e-12)
         assert got_one[b].item() == pytest.approx(to_v, rel=1e-12)
+
+
+def test_margin_and_free_space_match_brute_force():
+    """hand.margin: a contact point costs max(0, d - margin); hand.w_free's term: the mean over the free points
+    of max(0, margin - d), d the distance to the nearest hand vertex."""
+    g = torch.Generator().manual_seed(1)
+    verts = torch.randn(2, 30, 3, generator=g, dtype=torch.float64)
+    pts = torch.randn(2, 9, 3, generator=g, dtype=torch.float64)
+    mask = torch.tensor([[True] * 9, [True, True, False, False, True, False, False, False, False]])
+    margin = 0.6
+    got = chamfer(verts, pts, mask, "points_to_hand", margin)
+    free = free_space(verts, pts, mask, margin)
+    for b in range(2):
+        d = [min(np.linalg.norm(c - v) for v in verts[b].numpy()) for c in pts[b][mask[b]].numpy()]
+        assert got[b].item() == pytest.approx(np.mean([max(0.0, x - margin) for x in d]), rel=1e-12)
+        assert free[b].item() == pytest.approx(np.mean([max(0.0, margin - x) for x in d]), rel=1e-12)
+    assert 0 < free[0].item() and 0 < got[0].item()             # both hinges are active somewhere here
+
+
+def test_free_space_term_pushes_the_hand_out_of_free_points():
+    """With object points not in contact inside the initial hand, hand.w_free > 0 moves the hand away from
+    them: their penetration of the margin band falls, and more than with w_free = 0."""
+    from contactart_data.hand.layer import HandLayer
+
+    layer = HandLayer()
+    pose0, shape = torch.zeros(1, 48), torch.zeros(1, 10)
+    trans0 = torch.tensor([[0.0, 0.0, 0.5]])
+    verts0 = pose_hands(layer, pose0, shape, trans0)[0]
+    contacts, cmask = verts0[:, :3] + 0.005, torch.ones(1, 3, dtype=torch.bool)
+    free, fmask = verts0[:, 300:340] + 0.002, torch.ones(1, 40, dtype=torch.bool)
+    cfg = HandConfig(iters=30, chamfer="points_to_hand", margin=0.01, lr_trans=1e-3)
+    before = free_space(verts0, free, fmask, 0.01).item()
+    after = {}
+    for w in (0.0, 100.0):
+        pose, trans = refine_hands(layer, pose0, shape, trans0, contacts, cmask,
+                                   dataclasses.replace(cfg, w_free=w), free, fmask)
+        after[w] = free_space(pose_hands(layer, pose, shape, trans)[0], free, fmask, 0.01).item()
+    assert after[100.0] < 0.5 * before and after[100.0] < 0.5 * after[0.0], (before, after)
 
 
 def test_procrustes_undoes_a_similarity_transform():

@@ -338,6 +338,17 @@ def test_training_with_a_contact_head_and_eval_with_hands(store, tmp_path):
     assert _timeless(outs[0]["categories"]) == _timeless(outs[1]["categories"])
     md = (tmp_path / "h0" / "results.md").read_text()
     assert "Contact map" in md and "| laptop | MPJPE |" in md
+    # hand.w_free reaches every refined column (the object points outside its C), and nothing else
+    r = CliRunner().invoke(main, ["eval", str(run), str(store), "--at", "v1", "--split", "all", "--hands",
+                                  "--set", "hand.iters=5", "--set", "hand.inits=[noisy_gt]", "--set", "hand.margin=0.02",
+                                  "--set", "hand.w_free=100", "--out", str(tmp_path / "hf")])
+    assert r.exit_code == 0, r.output
+    free = json.loads((tmp_path / "hf" / "results.json").read_text())["categories"]["laptop"]["hands"]
+    fcols = free["settings"]["noisy_gt"]["columns"]
+    assert fcols["init"]["contact"] == cols["init"]["contact"]
+    refined = [k for k in cols if k != "init" and cols[k]["contact"] != cols["init"]["contact"]]
+    assert "gt_contacts" in refined, refined    # (this tiny model's segmentation and head may find no contact)
+    assert all(fcols[k]["contact"]["MPJPE"] != cols[k]["contact"]["MPJPE"] for k in refined), (refined, fcols)
     # a structural contact setting cannot be changed at evaluation
     r = CliRunner().invoke(main, ["eval", str(run), str(store), "--set", "contact.hidden=8"])
     assert r.exit_code == 2 and "contact sampling settings" in r.output

@@ -102,7 +102,14 @@ def evaluate_hands(samples: Samples, config: ModelConfig, seg: torch.Tensor,
                     chosen = (contact_map[sl] > config.contact.threshold if col == "predicted" else true_c[sl])
                     c, m = _points_where(pts, chosen & valid[sl])
                 m = m & torch.from_numpy(detected[sl])[:, None]          # no initial hand: nothing to refine
-                p, tr = refine_hands(layer, pose0[sl], shape0[sl], trans0[sl], c, m, hc)
+                free = free_m = None
+                if hc.w_free > 0:
+                    # the object points (the estimator's segmentation) outside this column's C stay hand.margin
+                    # from the hand; Closest's C are some of those points, matched exactly
+                    is_obj = (seg[sl] >= SEG_FIRST_PART) & valid[sl]
+                    in_c = (pts[:, :, None, :] == c[:, None, :, :]).all(-1).any(-1) if col == "closest" else chosen
+                    free, free_m = _points_where(pts, is_obj & ~in_c)
+                p, tr = refine_hands(layer, pose0[sl], shape0[sl], trans0[sl], c, m, hc, free, free_m)
                 poses.append(p)
                 transes.append(tr)
             pose, trans = torch.cat(poses), torch.cat(transes)

@@ -1,0 +1,97 @@
+"""Compare hand-refinement objectives on val with the *true* contacts and no trained model (issue 16): each
+variant of `hand.*` refines the same noisy initial hands (noisy_gt, calibrated to hand.init_mpjpe on the frames
+with contacts, as `contactart eval --hands` does) toward the frames' true contact points; `w_free` gets the
+object points (true segmentation) outside the contacts.
+
+    .venv/bin/python tools/hand_objective_val.py data/train5 --at v1 --category laptop \\
+        --variant chamfer=two_way --variant chamfer=points_to_hand,lr_trans=3e-4 \\
+        --variant chamfer=points_to_hand,margin=0.02,w_free=10
+
+Prints, per variant, MPJPE / MPVPE / PA-MPJPE (mm, means over the frames with contacts), the share of those
+frames whose MPJPE fell, and the largest rise on one frame. An empty variant is the config's default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from contactart_data.hand.layer import HandLayer  # noqa: E402
+from contactart_data.hand.resolve import load_hand_model_for  # noqa: E402
+from contactart_data.model.config import load_config  # noqa: E402
+from contactart_data.model.data import load_samples, true_contacts  # noqa: E402
+from contactart_data.model.evaluate import valid_points  # noqa: E402
+from contactart_data.model.hand_eval import _points_where  # noqa: E402
+from contactart_data.model.hand_refine import calibrate_noise, hand_errors, noisy_hands, refine_hands  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _variant(text: str, fields: dict) -> dict:
+    out = {}
+    for item in filter(None, text.split(",")):
+        key, _, value = item.partition("=")
+        if key not in fields:
+            sys.exit(f"--variant: unknown hand.{key}")
+        kind = type(fields[key])
+        out[key] = value if kind is str else kind(float(value)) if kind is int else float(value)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dataset")
+    ap.add_argument("--at", default=None)
+    ap.add_argument("--category", required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--variant", action="append", default=None, help="comma-separated hand.KEY=VALUE (repeatable)")
+    ap.add_argument("--config", default=str(REPO / "recipes" / "model" / "contact.yaml"))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    cfg = load_config(args.config)
+    hc, d = cfg.hand, cfg.data
+    variants = [_variant(v, dataclasses.asdict(hc)) for v in (args.variant or [""])]
+    s = load_samples(args.dataset, args.category, args.split, version=args.at, depth=d.depth, points=d.points,
+                     threshold=d.threshold)
+    t = s.tensors
+    layer = HandLayer(load_hand_model_for(s.dataset["hand_model"]), dtype=torch.float32)
+    c_true = true_contacts(t, cfg.contact.radius)
+    idx = torch.nonzero(c_true.any(-1))[:, 0]
+    keys = list(zip(s.ids["episode_id"], s.ids["view"], s.ids["frame"], strict=True))
+    gp, gs, gt = (t[k].double().numpy() for k in ("hand_pose", "hand_shape", "hand_trans"))
+    cal = idx.numpy()
+    scale = calibrate_noise(layer, gp[cal], gs[cal], gt[cal], [keys[i] for i in cal], hc)
+    p0, t0 = noisy_hands(gp, gt, keys, hc, scale, layer.model.side)
+    p0, t0 = torch.from_numpy(p0).float()[idx], torch.from_numpy(t0).float()[idx]
+    sh = t["hand_shape"][idx]
+    truth = (sh, t["hand_pose"][idx], t["hand_trans"][idx], sh)
+    before = hand_errors(layer, p0, t0, *truth)
+    c, m = _points_where(t["points"][idx], c_true[idx])
+    obj = (t["seg_slot"] >= 2) & valid_points(t)
+    free, free_m = _points_where(t["points"][idx], obj[idx] & ~c_true[idx])
+    print(f"{args.dataset} @ {args.at or 'main'} {args.category} {args.split}: {len(idx)} frames with contacts "
+          f"({int(m.sum())} true contact points), init MPJPE {before['MPJPE'].mean():.1f} / MPVPE "
+          f"{before['MPVPE'].mean():.1f} / PA-MPJPE {before['PA-MPJPE'].mean():.1f} mm\n")
+    print("| variant | MPJPE | MPVPE | PA-MPJPE | frames improved | largest rise | s |\n|---|---|---|---|---|---|---|")
+    for v in variants:
+        h = dataclasses.replace(hc, **v).check()
+        tic = time.perf_counter()
+        use_free = h.w_free > 0
+        pose, trans = refine_hands(layer, p0, sh, t0, c, m, h, free if use_free else None,
+                                   free_m if use_free else None)
+        e = hand_errors(layer, pose, trans, *truth)
+        a, b = e["MPJPE"], before["MPJPE"]
+        name = ", ".join(f"{k}={x}" for k, x in v.items()) or "default"
+        print(f"| {name} | {a.mean():.1f} | {e['MPVPE'].mean():.1f} | {e['PA-MPJPE'].mean():.1f} | "
+              f"{(a < b).mean():.2f} | +{(a - b).max():.1f} | {time.perf_counter() - tic:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
