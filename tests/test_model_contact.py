@@ -255,3 +255,35 @@ def test_a_run_differing_only_in_evaluation_settings_resumes(tmp_path):
     assert _resume(run, same)[1] == 1
     with pytest.raises(ContactArtError, match="contact.hidden"):
         _resume(run, config_from_dict({**base, "contact": {"head": "diffusion", "hidden": 64}}))
+
+
+def _hand_results(f1: float, mpjpe: float) -> dict:
+    cols = {k: {"contact": {"MPJPE": mpjpe + d, "MPVPE": mpjpe + d, "PA-MPJPE": 10.0}}
+            for k, d in (("init", 10.0), ("closest", 5.0), ("predicted", 0.0), ("gt_contacts", 1.0))}
+    return {"categories": {"laptop": {"contact": {"precision": f1, "recall": f1, "F1": f1, "IoU": f1},
+                                      "hands": {"settings": {"noisy_gt": {"frames": 3, "columns": cols}}}}}}
+
+
+def test_hand_table_over_seeds(tmp_path, monkeypatch, capsys):
+    """tools/hand_table.py (docs/results.md's Table 4): several files under one name are seeds, each cell their
+    mean ± sample std; one file prints plain values."""
+    import importlib.util
+    import json
+    import sys
+    from pathlib import Path
+
+    tools = Path(__file__).parents[1] / "tools"
+    monkeypatch.syspath_prepend(str(tools))
+    spec = importlib.util.spec_from_file_location("hand_table", tools / "hand_table.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    paths = []
+    for k, (f1, mpjpe) in enumerate([(10.0, 50.0), (14.0, 54.0)]):
+        paths.append(tmp_path / f"r{k}.json")
+        paths[-1].write_text(json.dumps(_hand_results(f1, mpjpe)))
+    monkeypatch.setattr(sys, "argv", ["hand_table.py", f"Ours={paths[0]},{paths[1]}", f"Regression={paths[0]}"])
+    tool.main()
+    out = capsys.readouterr().out
+    assert "| laptop | Ours | 12.00 ± 2.83 |" in out and "| laptop | Regression | 10.00 |" in out
+    # MPJPE: Init 60/64, Closest 55/59, Ours 50/54 (std 2.83), Regression 50 (one file), GT contacts 51/55
+    assert "| MPJPE | 62.0 ± 2.8 | 57.0 ± 2.8 | 52.0 ± 2.8 | 50.0 | 53.0 ± 2.8 |" in out

@@ -3,6 +3,9 @@ files of the three contact heads.
 
     python tools/hand_table.py Ours=runs/contact/eval-test/results.json \
         Affine=runs/contact-affine/eval-test/results.json Regression=runs/contact-regression/eval-test/results.json
+    python tools/hand_table.py Ours=runs/contact/eval-test/results.json,runs/contact-s1/eval-test/results.json ...
+
+Several comma-separated files under one NAME are seeds: each cell is then their mean ± std (sample std).
 
 Hand columns: Init and Closest (from the first file: they need no contact head, and every file computes the
 same ones from the same seeded initial hands), then the `predicted` column of each file under its NAME, then
@@ -14,6 +17,7 @@ mean over the categories all files hold. The paper's Table 4 (HOI4D) is printed 
 from __future__ import annotations
 
 import argparse
+import statistics
 
 from results_table import named_results  # tools/ is the script's folder, so first on sys.path
 
@@ -22,45 +26,67 @@ PAPER_TAB4 = {"MPVPE": {"Init": 71.6, "Closest": 60.5, "Regression": 52.4, "Affi
 METRICS = ("MPJPE", "MPVPE", "PA-MPJPE")
 
 
+def _fmt(vals: list[float], digits: int = 1) -> str:
+    """A value, or mean ± std (sample std) over seeds."""
+    if len(vals) == 1:
+        return f"{vals[0]:.{digits}f}"
+    return f"{statistics.mean(vals):.{digits}f} ± {statistics.stdev(vals):.{digits}f}"
+
+
+def _load(ap: argparse.ArgumentParser, items: list[str]) -> list[tuple[str, list[dict]]]:
+    """(NAME, [results.json, ...]) of each NAME=A.json[,B.json,...] argument: several files are seeds."""
+    out = []
+    for item in items:
+        name, _, paths = item.partition("=")
+        out.append((name, [r for _, r in named_results(ap, [f"{name}={p}" for p in paths.split(",")])]))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("results", nargs="+", metavar="NAME=RESULTS.json")
+    ap.add_argument("results", nargs="+", metavar="NAME=RESULTS.json[,RESULTS.json...]")
     args = ap.parse_args()
-    runs = named_results(ap, args.results)
-    cats = [c for c in runs[0][1]["categories"] if all(c in r["categories"] for _, r in runs)]
-    first = runs[0][1]["categories"]
+    runs = _load(ap, args.results)
+    cats = [c for c in runs[0][1][0]["categories"] if all(c in r["categories"] for _, rs in runs for r in rs)]
+    first = runs[0][1]
+    seeds = ", ".join(f"{n} {len(rs)}" for n, rs in runs)
+    print(f"Runs (seeds) per head: {seeds}; several: mean ± std over them.\n")
     print("Contact map, per point (%), test split:\n")
     print("| Category | Head | precision | recall | F1 | IoU |\n|---|---|---|---|---|---|")
     for c in cats:
-        for name, r in runs:
-            s = r["categories"][c]["contact"]
-            print(f"| {c} | {name} | {s['precision']:.1f} | {s['recall']:.1f} | {s['F1']:.1f} | {s['IoU']:.1f} |")
-    settings = list(first[cats[0]]["hands"]["settings"]) if cats else []
+        for name, rs in runs:
+            sc = [r["categories"][c]["contact"] for r in rs]
+            print(f"| {c} | {name} | " + " | ".join(_fmt([x[k] for x in sc], 2) for k in ("precision", "recall",
+                                                                                        "F1", "IoU")) + " |")
+    settings = list(first[0]["categories"][cats[0]]["hands"]["settings"]) if cats else []
     for init in settings:
         cols = ["Init", "Closest"] + [n for n, _ in runs] + ["GT contacts"]
-        print(f"\nHands, initial hand `{init}` (mm, camera frame, mean over frames with contacts):\n")
+        print(f"\nHands, initial hand `{init}` (mm, camera frame, mean over frames with contacts; Init, Closest "
+              f"and GT contacts from the runs of {runs[0][0]}):\n")
         print("| Category | Metric | " + " | ".join(cols) + " | paper (HOI4D): Init / Closest / Regression / "
               "Affine / Ours |")
         print("|---|---|" + "---|" * (len(cols) + 1))
-        mean: dict[tuple[str, str], list[float]] = {}
+        mean: dict[tuple[str, str], list[list[float]]] = {}
         for c in cats:
-            base = first[c]["hands"]["settings"][init]["columns"]
+            base = [r["categories"][c]["hands"]["settings"][init]["columns"] for r in first]
             for i, m in enumerate(METRICS):
-                vals = [base["init"]["contact"][m], base["closest"]["contact"][m]]
-                vals += [r["categories"][c]["hands"]["settings"][init]["columns"]["predicted"]["contact"][m]
-                         for _, r in runs]
-                vals.append(base["gt_contacts"]["contact"][m])
+                vals = [[b["init"]["contact"][m] for b in base], [b["closest"]["contact"][m] for b in base]]
+                vals += [[r["categories"][c]["hands"]["settings"][init]["columns"]["predicted"]["contact"][m]
+                          for r in rs] for _, rs in runs]
+                vals.append([b["gt_contacts"]["contact"][m] for b in base])
                 for col, v in zip(cols, vals, strict=True):
                     mean.setdefault((m, col), []).append(v)
                 paper = " / ".join(str(PAPER_TAB4[m][k]) for k in ("Init", "Closest", "Regression", "Affine", "Ours")
                                    ) if m in PAPER_TAB4 else ""
-                h = first[c]["hands"]["settings"][init]
+                h = first[0]["categories"][c]["hands"]["settings"][init]
                 rate = f", detected {100 * h['detection_rate']:.0f}%" if "detection_rate" in h else ""
                 label = f"{c} ({h['frames']} frames{rate})" if i == 0 else ""
-                print(f"| {label} | {m} | " + " | ".join(f"{v:.1f}" for v in vals) + f" | {paper} |")
-        for i, m in enumerate(METRICS):
-            vals = [sum(mean[(m, col)]) / len(mean[(m, col)]) for col in cols]
-            print(f"| {'Mean' if i == 0 else ''} | {m} | " + " | ".join(f"{v:.1f}" for v in vals) + " | |")
+                print(f"| {label} | {m} | " + " | ".join(_fmt(v) for v in vals) + f" | {paper} |")
+        if len(cats) > 1:
+            for i, m in enumerate(METRICS):
+                # the mean over categories of each column's per-category mean over seeds
+                vals = [statistics.mean(statistics.mean(v) for v in mean[(m, col)]) for col in cols]
+                print(f"| {'Mean' if i == 0 else ''} | {m} | " + " | ".join(f"{v:.1f}" for v in vals) + " | |")
 
 
 if __name__ == "__main__":
