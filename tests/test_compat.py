@@ -72,6 +72,8 @@ def test_every_loader_reads_the_fixture(old_store):
     images = FrameDataset(old_store, split="all", points=64)
     item = images[0]
     np.testing.assert_array_equal(np.asarray(item["rgb"]), ep["views/0/rgb"][int(item["frame"])])
+    # its point-cloud set predates the `exact_within` attribute: its contact_dist is exact to 1 cm only
+    assert float(sample["contact_exact"]) == pytest.approx(0.01)
     seqs = SequenceDataset(old_store, split="all", points=64, window=(-1, 0))
     window = seqs[0]
     assert np.asarray(window["points"]).shape[:2] == (2, 64)

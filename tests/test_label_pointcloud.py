@@ -126,3 +126,32 @@ def test_one_episode_hand_shared_by_views_changes_nothing(rendered):
         for name in alone:
             assert shared[name].dtype == alone[name].dtype and shared[name].tobytes() == alone[name].tobytes(), name
     assert len(hand._meshes) == int(ep.attrs["n_frames"])  # every frame's index built once, then reused
+
+
+def test_contact_distances_are_exact_up_to_the_sets_exact_range(rendered):
+    """Every object point's stored `contact_dist` below the set's `exact_within` (3 cm) is its exact distance to
+    the posed hand mesh (float16), and the loaders pass the range on as `contact_exact`: beyond it the stored
+    value is a lower bound, which made points several cm from the hand look within 2 cm before 2026-12-24."""
+    from contactart_data.contact.distance import point_mesh_distance
+    from contactart_data.contact.samples import hand_vertices
+    from contactart_data.conventions.labelsets import CLOUD_EXACT_WITHIN
+    from contactart_data.loaders import PointCloudDataset
+
+    ds, ep, clean, _ = _sets(rendered)
+    assert clean.attrs["exact_within"] == CLOUD_EXACT_WITHIN == 0.03
+    model = load_hand_model()
+    verts = hand_vertices(model, ep["sim/hand_pose"], ep["sim/hand_shape"], ep["sim/hand_trans"])
+    world_from_cam = np.linalg.inv(np.asarray(ep.view_attrs("0")["extrinsics"], dtype=np.float64))
+    seg, dist, points = clean["seg"][...], clean["contact_dist"][...].astype(np.float64), clean["points"][...]
+    checked = 0
+    for t in range(len(seg)):
+        sel = (seg[t] >= 2) & (dist[t] < 0.03)
+        if not sel.any():
+            continue
+        world = points[t][sel].astype(np.float64) @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+        exact, _ = point_mesh_distance(world, verts[t], np.asarray(model.f), exact_within=0.2)
+        np.testing.assert_allclose(dist[t][sel], exact, rtol=2e-3, atol=2e-5)   # float16, float32 points
+        checked += int(sel.sum())
+    assert checked >= 20, checked
+    sample = PointCloudDataset(rendered, split="all", points=POINTS, depth="clean")[0]
+    assert float(sample["contact_exact"]) == pytest.approx(0.03)

@@ -287,3 +287,18 @@ def test_hand_table_over_seeds(tmp_path, monkeypatch, capsys):
     assert "| laptop | Ours | 12.00 ± 2.83 |" in out and "| laptop | Regression | 10.00 |" in out
     # MPJPE: Init 60/64, Closest 55/59, Ours 50/54 (std 2.83), Regression 50 (one file), GT contacts 51/55
     assert "| MPJPE | 62.0 ± 2.8 | 57.0 ± 2.8 | 52.0 ± 2.8 | 50.0 | 53.0 ± 2.8 |" in out
+
+
+def test_true_contacts_refuse_a_radius_beyond_the_exact_range():
+    """contact.radius past the label set's `contact_exact` would count points whose stored distance is only a
+    lower bound: a one-line error naming the fix; within the range, the points under the radius."""
+    from contactart_data.errors import ContactArtError
+    from contactart_data.model.data import true_contacts
+
+    t = {"contact": torch.tensor([[True, False, False, False]]), "seg_slot": torch.tensor([[2, 2, 2, 1]]),
+         "contact_dist": torch.tensor([[0.004, 0.015, 0.025, 0.001]]), "n_valid": torch.tensor([4]),
+         "points": torch.zeros(1, 4, 3)}
+    assert true_contacts({**t, "contact_exact": torch.tensor([0.03])}, 0.02).tolist() == [[True, True, False, False]]
+    with pytest.raises(ContactArtError, match=r"contact.radius 0.02 m is beyond the 0.01 m .*relabel"):
+        true_contacts({**t, "contact_exact": torch.tensor([0.01])}, 0.02)
+    assert true_contacts({**t, "contact_exact": torch.tensor([0.01])}, None).tolist() == [[True, False, False, False]]

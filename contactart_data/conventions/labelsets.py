@@ -13,6 +13,29 @@ from contactart_data.errors import ContactArtError
 
 DEPTH_KINDS = ("stereo", "clean")
 
+# A point-cloud set's `contact_dist` is the exact distance of the clean point to the hand surface up to
+# `cloud_exact_within(threshold)` and a lower bound beyond (the distance to the hand's bounding box, or the
+# nearest vertex less the longest edge: contact.point_mesh_distance). The models widen the contact region to
+# `contact.radius` (2 cm by default: the hand hides its own contact patch), so the exact range must cover it.
+# Sets written before 2026-12-24 were exact only to max(1 cm, 2 x threshold) and do not say so: on train5's
+# laptop test clouds (clean), 66% of the points under 2 cm by their stored distance were >= 2 cm from the hand
+# (1582 of 2413), some 7 cm; 3 cm leaves room above the default radius.
+CLOUD_EXACT_WITHIN = 0.03  # m
+LEGACY_CLOUD_EXACT_WITHIN = 0.01  # m: sets without an `exact_within` attribute
+
+
+def cloud_exact_within(threshold: float) -> float:
+    """The range (m) within which a new point-cloud set's `contact_dist` is exact (its `exact_within` attribute)."""
+    return max(CLOUD_EXACT_WITHIN, 2 * threshold)
+
+
+def stored_cloud_exact_within(attrs: dict) -> float:
+    """The exact range of a stored point-cloud set: its `exact_within` attribute, or for sets written before it
+    existed, max(1 cm, 2 x threshold), the range the labeller used then."""
+    if "exact_within" in attrs:
+        return float(attrs["exact_within"])
+    return max(LEGACY_CLOUD_EXACT_WITHIN, 2 * float(attrs["threshold"]))
+
 _OBJECT = re.compile(r"^object_s(?P<samples>auto|\d+)_t(?P<mm>[0-9.e+-]+)mm$")
 _CLOUD = re.compile(r"^pc_v(?P<view>[^_]+)_(?P<depth>[a-z]+)_n(?P<points>\d+)_t(?P<mm>[0-9.e+-]+)mm$")
 

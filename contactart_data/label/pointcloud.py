@@ -7,6 +7,7 @@ import numpy as np
 from contactart_data.contact.distance import MeshIndex, point_mesh_distance
 from contactart_data.conventions.camera import backproject_pixels
 from contactart_data.conventions.frames import pose_from_pq
+from contactart_data.conventions.labelsets import cloud_exact_within
 from contactart_data.conventions.nocs import box_corners, part_pose, points_to_nocs
 from contactart_data.conventions.slots import SEG_FIRST_PART, SEG_HAND
 
@@ -103,7 +104,7 @@ def label_frame(
             part = parts[name]
             nocs[mask] = points_to_nocs(clean_world[mask], np.asarray(part["nocs"]["center"]),
                                         np.float64(part["nocs"]["scale"]), pose=poses[i])
-    dist, _ = point_mesh_distance(clean_world, hand_verts, hand_faces, exact_within=max(0.01, 2 * threshold),
+    dist, _ = point_mesh_distance(clean_world, hand_verts, hand_faces, exact_within=cloud_exact_within(threshold),
                                   mesh=hand_mesh)
     on_object = labels >= SEG_FIRST_PART
     out.update(

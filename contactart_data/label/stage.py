@@ -24,7 +24,7 @@ from contactart_data.contact import (
     surface_samples,
 )
 from contactart_data.contact.distance import MeshIndex
-from contactart_data.conventions.labelsets import object_set_name, pointcloud_set_name
+from contactart_data.conventions.labelsets import cloud_exact_within, object_set_name, pointcloud_set_name
 from contactart_data.conventions.seeds import stable_seed
 from contactart_data.errors import ContactArtError
 from contactart_data.scale import RayOptions, run_units
@@ -208,6 +208,7 @@ def label_view(ds: Dataset, episode_id: str, view: str, depth_kind: str, n_point
         "depth": depth_kind,
         "points": int(n_points),
         "threshold": float(threshold),
+        "exact_within": cloud_exact_within(threshold),
         "seed": seed,
         "hand_model": dict(ds.hand_model or {}),
         "intrinsics": K.tolist(),

@@ -265,7 +265,7 @@ class _StoreDataset(torch.utils.data.Dataset):
 
 # Sample keys that no frame of an (episode, view) changes: stored once per set, without the frame axis.
 CONSTANT_KEYS = frozenset({"part_extents", "box_center", "nocs_center", "slot_valid", "joint_type", "joint_limits",
-                           "joint_valid", "hand_shape", "intrinsics", "extrinsics", "up"})
+                           "joint_valid", "hand_shape", "intrinsics", "extrinsics", "up", "contact_exact"})
 
 
 def _set_keys(e, view: str, arrays: dict[str, np.ndarray], max_parts: dict[str, int], max_joints: dict[str, int],
@@ -290,6 +290,7 @@ def _set_keys(e, view: str, arrays: dict[str, np.ndarray], max_parts: dict[str, 
         s["nocs"] = arrays["nocs"]
         s["contact"] = arrays["contact"]
         s["contact_dist"] = arrays["contact_dist"].astype(np.float32)
+        s["contact_exact"] = np.float32(e.contact_exact[view])
         s["pixel"] = arrays["pixel"].astype(np.int64)
         s["n_valid"] = arrays["valid"].astype(np.int64)
         s["seg_slot"] = seg_to_slot(s["seg"], e.link_slots)

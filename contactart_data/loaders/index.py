@@ -11,7 +11,11 @@ from typing import Any
 
 import numpy as np
 
-from contactart_data.conventions.labelsets import parse_set_name, pointcloud_set_name
+from contactart_data.conventions.labelsets import (
+    parse_set_name,
+    pointcloud_set_name,
+    stored_cloud_exact_within,
+)
 from contactart_data.conventions.slots import link_slot_table
 from contactart_data.conventions.splits import (
     HASH_FRACTIONS,
@@ -121,6 +125,8 @@ class EpisodeIndex:
     intrinsics: dict[str, np.ndarray] = field(default_factory=dict)  # view -> [3, 3]
     extrinsics: dict[str, np.ndarray] = field(default_factory=dict)  # view -> [4, 4]
     image_keys: dict[str, list[str]] = field(default_factory=dict)  # view -> arrays present
+    # view -> the range (m) within which its label set's contact_dist is exact (conventions.labelsets)
+    contact_exact: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -185,6 +191,8 @@ def build_index(path: str, version: str | None, set_name_of: Any, need_labels: b
             name = set_name_of(v)
             if need_labels and name not in present:
                 raise _missing_labels(path, eid, name)
+            if name in present:
+                e.contact_exact[v] = stored_cloud_exact_within(ep.label_attrs(name))
             sets[(k, v)] = name
         episodes.append(e)
     splits, rule = _stored_splits(ds.attrs.get("splits"), episodes)

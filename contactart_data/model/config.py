@@ -218,7 +218,9 @@ class ContactConfig:
     # The contact map: object points whose clean point lies within `radius` m of the hand surface (the paper:
     # "smaller than a threshold", unspecified). null = the label set's own `contact` (data.threshold, 5 mm).
     # Partial clouds rarely hold points within 5 mm of the hand (the hand hides its own contact patch):
-    # RADIUS_NOTE in docs/model.md gives the measured shares.
+    # RADIUS_NOTE in docs/model.md gives the measured shares. It must lie within the range where the label set's
+    # contact_dist is exact (`contact_exact`: 3 cm for sets labelled since 2026-12-24, 1 cm before; beyond it
+    # a lower bound that called points up to ~7 cm from the hand "in contact"): data.true_contacts refuses more.
     radius: float | None = 0.02
     weight: float = 1.0              # lambda_diff of L = L_pose + lambda_adv L_adv + lambda_diff L_diff (Eq 8)
     hidden: int = 128                # width of the noise (or regression) MLP's hidden layers

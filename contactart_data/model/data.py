@@ -23,7 +23,7 @@ from contactart_data.model.geometry import box_from_extents
 # The sample keys a model uses (docs/loaders.md gives shapes, frames and units), and those `RotateUp` needs
 # besides them to move a sample consistently.
 KEYS = ("points", "seg_slot", "nocs", "part_rot", "part_rot6d", "slot_valid", "slot_visible", "part_nocs_scale",
-        "part_nocs_trans", "nocs_box", "part_center", "boxes", "n_valid", "contact", "contact_dist")
+        "part_nocs_trans", "nocs_box", "part_center", "boxes", "n_valid", "contact", "contact_dist", "contact_exact")
 AUGMENT_KEYS = ("up", "part_trans", "part_scale", "part_extents", "box_center", "nocs_center", "joint_type",
                 "joint_axis", "joint_pivot", "hand_joints", "hand_pose", "hand_shape", "hand_trans")
 IDS = ("episode_id", "instance_id", "view", "frame")
@@ -125,10 +125,17 @@ def true_contacts(tensors: dict[str, torch.Tensor], radius: float | None) -> tor
     """(B, N) bool: the ground-truth contact map of the valid points. radius None: the label set's `contact`
     (object points within its threshold of the hand surface); else the object points (`seg_slot` >= 2) whose
     clean point lies within `radius` m of the hand surface (`contact_dist`), a wider contact region than the
-    label set's without relabelling."""
+    label set's without relabelling. `contact_dist` is exact only up to the set's `contact_exact` (a lower bound
+    beyond it), so a radius past that is refused: it would call points far from the hand in contact."""
     valid = valid_points(tensors)
     if radius is None:
         return tensors["contact"] & valid
+    exact = tensors.get("contact_exact")
+    if exact is not None and len(exact) and radius > float(exact.min()) + 1e-6:
+        raise ContactArtError(
+            f"contact.radius {radius:g} m is beyond the {float(exact.min()):g} m within which this label set's "
+            f"contact_dist is exact (a lower bound beyond): relabel the dataset with this version of contactart_data "
+            f"(`contactart run RECIPE --out NEW_FOLDER`), or set contact.radius <= {float(exact.min()):g}")
     on_object = tensors["seg_slot"] >= SEG_FIRST_PART
     return on_object & (tensors["contact_dist"].float() < radius) & valid
 

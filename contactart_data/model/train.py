@@ -109,6 +109,9 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
                          threshold=d.threshold, progress=progress)
     val = load_samples(d.dataset, category, d.val_split, version=d.version, depth=d.depth, points=d.points,
                        threshold=d.threshold, progress=progress).subset(d.val_samples)
+    if config.contact.head != "none":
+        for s in (train, val):                          # a radius past the labels' exact range: refused now
+            true_contacts(s.tensors, config.contact.radius)
     p = train.tensors["slot_valid"].shape[1]
     torch.manual_seed(stable_seed("init", t.seed))
     device = config.device()
