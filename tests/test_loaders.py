@@ -54,7 +54,7 @@ def _pc(store, **kw):
 # Documented keys (docs/loaders.md): shape with P, J, N symbolic, and dtype.
 PC_KEYS = {
     "points": (("N", 3), torch.float32), "seg": (("N",), torch.int64), "nocs": (("N", 3), torch.float32),
-    "contact": (("N",), torch.bool), "contact_dist": (("N",), torch.float32), "pixel": (("N",), torch.int64),
+    "contact": (("N",), torch.bool), "contact_dist": (("N",), torch.float32), "contact_exact": ((), torch.float32), "pixel": (("N",), torch.int64),
     "n_valid": ((), torch.int64),
     "part_rot": (("P", 3, 3), torch.float32), "part_rot6d": (("P", 6), torch.float32),
     "part_trans": (("P", 3), torch.float32), "part_scale": (("P",), torch.float32),

@@ -364,8 +364,8 @@ def _timeless(x):
 def test_refinement_with_true_contacts_lowers_the_hand_error(store):
     """With C = the true contact points of each frame, the refinement moves the noisy initial hand towards the
     truth: the mean MPJPE over the frames with contacts falls by >= 10%, and MPJPE falls on >= 60% of those
-    frames (not on every one, as issue 16 asks: with the default objective 21 of 66 frames got worse here,
-    mostly frames with 1-2 contact points; docs/model.md)."""
+    frames (not on every one, as issue 16 asks: on train5-laptop val with exact contact distances it falls on
+    82% of the frames with contacts, and no objective tried reaches all; docs/model.md, docs/results.md)."""
     from contactart_data.hand.layer import HandLayer
     from contactart_data.hand.resolve import load_hand_model_for
     from contactart_data.model.config import HandConfig
