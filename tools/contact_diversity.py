@@ -14,6 +14,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from contactart_data.conventions.categories import CATEGORIES  # noqa: E402
+from contactart_data.errors import ContactArtError  # noqa: E402
 from contactart_data.model.data import load_samples  # noqa: E402
 from contactart_data.model.diversity import contact_diversity, diversity_markdown  # noqa: E402
 
@@ -30,8 +31,11 @@ def main() -> None:
     args = ap.parse_args()
     rows = []
     for c in args.category or CATEGORIES:
-        s = load_samples(args.dataset, c, args.split, version=args.at, depth=args.depth, points=args.points)
-        rows.append(contact_diversity(s, args.radius or None))
+        try:
+            s = load_samples(args.dataset, c, args.split, version=args.at, depth=args.depth, points=args.points)
+            rows.append(contact_diversity(s, args.radius or None))
+        except ContactArtError as exc:      # e.g. a category the store lacks: one line, not a traceback
+            sys.exit(f"contact_diversity: {exc}")
     print(f"{args.dataset} @ {args.at or 'main'}, split {args.split}, {args.depth} depth, {args.points} points, "
           f"contact radius {args.radius or 'label set'} m\n")
     print(diversity_markdown(rows))
