@@ -302,3 +302,9 @@ def test_true_contacts_refuse_a_radius_beyond_the_exact_range():
     with pytest.raises(ContactArtError, match=r"contact.radius 0.02 m is beyond the 0.01 m .*relabel"):
         true_contacts({**t, "contact_exact": torch.tensor([0.01])}, 0.02)
     assert true_contacts({**t, "contact_exact": torch.tensor([0.01])}, None).tolist() == [[True, False, False, False]]
+    # the check train runs before its first step: the same refusal, and a mixed batch is judged by its narrowest set
+    from contactart_data.model.data import check_contact_radius
+    check_contact_radius({"contact_exact": torch.tensor([0.03, 0.03])}, 0.02)
+    check_contact_radius({"contact_exact": torch.tensor([0.01])}, None)
+    with pytest.raises(ContactArtError, match=r"beyond the 0.01 m"):
+        check_contact_radius({"contact_exact": torch.tensor([0.03, 0.01])}, 0.02)

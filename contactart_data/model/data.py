@@ -130,14 +130,20 @@ def true_contacts(tensors: dict[str, torch.Tensor], radius: float | None) -> tor
     valid = valid_points(tensors)
     if radius is None:
         return tensors["contact"] & valid
+    check_contact_radius(tensors, radius)
+    on_object = tensors["seg_slot"] >= SEG_FIRST_PART
+    return on_object & (tensors["contact_dist"].float() < radius) & valid
+
+
+def check_contact_radius(tensors: dict[str, torch.Tensor], radius: float | None) -> None:
+    """Refuse (one-line ContactArtError) a contact radius beyond the range within which the samples' label sets
+    give exact `contact_dist` (`contact_exact`, (B,) m); radius None (the stored `contact` labels) always passes."""
     exact = tensors.get("contact_exact")
-    if exact is not None and len(exact) and radius > float(exact.min()) + 1e-6:
+    if radius is not None and exact is not None and len(exact) and radius > float(exact.min()) + 1e-6:
         raise ContactArtError(
             f"contact.radius {radius:g} m is beyond the {float(exact.min()):g} m within which this label set's "
             f"contact_dist is exact (a lower bound beyond): relabel the dataset with this version of contactart_data "
             f"(`contactart run RECIPE --out NEW_FOLDER`), or set contact.radius <= {float(exact.min()):g}")
-    on_object = tensors["seg_slot"] >= SEG_FIRST_PART
-    return on_object & (tensors["contact_dist"].float() < radius) & valid
 
 
 def mean_nocs_box(samples: Samples) -> torch.Tensor:

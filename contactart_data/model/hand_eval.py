@@ -94,9 +94,9 @@ def evaluate_hands(samples: Samples, config: ModelConfig, seg: torch.Tensor,
                     poses.append(pose0[sl])
                     transes.append(trans0[sl])
                     continue
+                is_obj = (seg[sl] >= SEG_FIRST_PART) & valid[sl]          # the estimator's object points
                 if col == "closest":
                     verts = pose_hands(layer, pose0[sl], shape0[sl], trans0[sl])[0]
-                    is_obj = (seg[sl] >= SEG_FIRST_PART) & valid[sl]
                     c, m = closest_points(verts.detach(), pts, is_obj, hc.closest_k)
                 else:
                     chosen = (contact_map[sl] > config.contact.threshold if col == "predicted" else true_c[sl])
@@ -106,7 +106,6 @@ def evaluate_hands(samples: Samples, config: ModelConfig, seg: torch.Tensor,
                 if hc.w_free > 0:
                     # the object points (the estimator's segmentation) outside this column's C stay hand.margin
                     # from the hand; Closest's C are some of those points, matched exactly
-                    is_obj = (seg[sl] >= SEG_FIRST_PART) & valid[sl]
                     in_c = (pts[:, :, None, :] == c[:, None, :, :]).all(-1).any(-1) if col == "closest" else chosen
                     free, free_m = _points_where(pts, is_obj & ~in_c)
                 p, tr = refine_hands(layer, pose0[sl], shape0[sl], trans0[sl], c, m, hc, free, free_m)

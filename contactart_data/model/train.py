@@ -24,7 +24,13 @@ from contactart_data.conventions.seeds import stable_seed
 from contactart_data.errors import ContactArtError
 from contactart_data.model.checkpoint import LAST, git_commit, save_checkpoint
 from contactart_data.model.config import CONTACT_SAMPLING, ModelConfig, config_from_dict
-from contactart_data.model.data import Samples, load_samples, mean_nocs_box, true_contacts
+from contactart_data.model.data import (
+    Samples,
+    check_contact_radius,
+    load_samples,
+    mean_nocs_box,
+    true_contacts,
+)
 from contactart_data.model.discriminator import BoxDiscriminator, adv_loss, d_loss
 from contactart_data.model.estimator import build_net, count_parameters, differentiable_boxes, pose_loss
 from contactart_data.model.evaluate import evaluate_samples, true_slot_mask, valid_points
@@ -111,7 +117,7 @@ def train_category(config: ModelConfig, category: str, *, progress: bool = True,
                        threshold=d.threshold, progress=progress).subset(d.val_samples)
     if config.contact.head != "none":
         for s in (train, val):                          # a radius past the labels' exact range: refused now
-            true_contacts(s.tensors, config.contact.radius)
+            check_contact_radius(s.tensors, config.contact.radius)
     p = train.tensors["slot_valid"].shape[1]
     torch.manual_seed(stable_seed("init", t.seed))
     device = config.device()
