@@ -200,6 +200,29 @@ def test_empty_contacts_keep_the_initial_hand_bit_for_bit():
     assert not torch.equal(trans[1], trans0[1])             # the frame with contacts moved
 
 
+def test_global_refinement_keeps_the_fingers():
+    """hand.refine=global moves the hand (rotation and translation) toward the contacts but leaves every finger
+    angle as initialised (to 1e-6 rad: the pose goes through Euler angles and back); refine=all moves them."""
+    from contactart_data.hand.layer import HandLayer
+    from contactart_data.model.hand_refine import pose_to_euler
+
+    layer = HandLayer()
+    g = torch.Generator().manual_seed(1)
+    pose0 = 0.1 * torch.randn(1, 48, generator=g)
+    trans0 = torch.tensor([[0.0, 0.0, 0.5]])
+    pts = layer(pose=pose0, shape=torch.zeros(1, 10), trans=trans0 + 0.03).vertices[:, ::97]
+    mask = torch.ones(pts.shape[:2], dtype=torch.bool)
+    fingers0 = pose_to_euler(pose0.double().numpy())[1]
+    for refine, moved in (("global", False), ("all", True)):
+        pose, trans = refine_hands(layer, pose0, torch.zeros(1, 10), trans0, pts, mask,
+                                   HandConfig(iters=30, refine=refine))
+        change = np.abs(pose_to_euler(pose.double().numpy())[1] - fingers0).max()
+        assert (change > 1e-3) if moved else (change < 1e-6), (refine, change)
+        assert float((trans - trans0).norm()) > 1e-3        # the hand moved toward the shifted points
+    with pytest.raises(ConfigError, match="hand.refine"):
+        HandConfig(refine="fingers").check()
+
+
 def test_contact_config_refusals():
     with pytest.raises(ConfigError, match="contact.head"):
         config_from_dict({"contact": {"head": "gan"}})

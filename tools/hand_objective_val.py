@@ -9,6 +9,8 @@ object points (true segmentation) outside the contacts.
 
 Prints, per variant, MPJPE / MPVPE / PA-MPJPE (mm, means over the frames with contacts), the share of those
 frames whose MPJPE fell, and the largest rise on one frame. An empty variant is the config's default.
+`--worst N` then lists, per variant, the N frames whose MPJPE rose most (initial and refined MPJPE, the wrist's
+error, the frame's contact points and their spread) and how the frames that rose differ from the others.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -52,6 +55,7 @@ def main() -> None:
     ap.add_argument("--category", required=True)
     ap.add_argument("--split", default="val")
     ap.add_argument("--variant", action="append", default=None, help="comma-separated hand.KEY=VALUE (repeatable)")
+    ap.add_argument("--worst", type=int, default=0, help="per variant, list the N frames whose MPJPE rose most")
     ap.add_argument("--config", default=str(REPO / "recipes" / "model" / "contact.yaml"))
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -80,6 +84,7 @@ def main() -> None:
           f"({int(m.sum())} true contact points), init MPJPE {before['MPJPE'].mean():.1f} / MPVPE "
           f"{before['MPVPE'].mean():.1f} / PA-MPJPE {before['PA-MPJPE'].mean():.1f} mm\n")
     print("| variant | MPJPE | MPVPE | PA-MPJPE | frames improved | largest rise | s |\n|---|---|---|---|---|---|---|")
+    rises = []
     for v in variants:
         h = dataclasses.replace(hc, **v).check()
         tic = time.perf_counter()
@@ -91,6 +96,29 @@ def main() -> None:
         name = ", ".join(f"{k}={x}" for k, x in v.items()) or "default"
         print(f"| {name} | {a.mean():.1f} | {e['MPVPE'].mean():.1f} | {e['PA-MPJPE'].mean():.1f} | "
               f"{(a < b).mean():.2f} | +{(a - b).max():.1f} | {time.perf_counter() - tic:.0f} |", flush=True)
+        rises.append((name, a, pose, trans))
+    n_c = m.sum(-1).numpy()
+    for name, a, pose, trans in rises if args.worst else []:
+        # where the error sits: the wrist (keypoint 0) position, and the hand's spread of contact points
+        kp = layer(pose=pose.float(), shape=sh, trans=trans.float(), return_vertices=False).keypoints
+        kp_true = layer(pose=truth[1], shape=sh, trans=truth[2], return_vertices=False).keypoints
+        kp_init = layer(pose=p0, shape=sh, trans=t0, return_vertices=False).keypoints
+        wrist0 = (kp_init[:, 0] - kp_true[:, 0]).norm(dim=-1).numpy() * 1000
+        wrist1 = (kp[:, 0] - kp_true[:, 0]).norm(dim=-1).numpy() * 1000
+        spread = torch.stack([(c[i][m[i]] - c[i][m[i]].mean(0)).norm(dim=-1).max() * 1000 for i in range(len(c))]).numpy()
+        b = before["MPJPE"]
+        print(f"\n{name}: the {args.worst} largest rises (MPJPE mm; wrist error mm; contact points and their "
+              f"largest distance from their centroid, mm); median over all frames: {int(np.median(n_c))} points, "
+              f"{float(np.median(spread)):.0f} mm spread\n")
+        print("| frame | init | refined | wrist init | wrist refined | contact points | spread |\n|---|---|---|---|---|---|---|")
+        for i in np.argsort(b - a)[: args.worst]:
+            print(f"| {keys[int(idx[i])]} | {b[i]:.1f} | {a[i]:.1f} | {wrist0[i]:.1f} | {wrist1[i]:.1f} | "
+                  f"{int(n_c[i])} | {spread[i]:.0f} |")
+        worse = a > b
+        if worse.any():
+            print(f"\nframes that rose ({int(worse.sum())}): median {int(np.median(n_c[worse]))} contact points "
+                  f"(others {int(np.median(n_c[~worse]))}), median init {float(np.median(b[worse])):.1f} mm "
+                  f"(others {float(np.median(b[~worse])):.1f})")
 
 
 if __name__ == "__main__":

@@ -288,6 +288,7 @@ class HandConfig:
     # shares an instance with train5's test split; re-chosen on train5 laptop val (139 contact frames, init 64.3
     # mm; tools/hand_lr_val.py): 49.6 / 49.3 / 50.7 / 53.6 mm at 5e-5 / 1e-4 / 2e-4 / 3e-4, the same choice.
     lr_trans: float = 1e-4
+    refine: str = "all"              # all: global rotation, translation and finger angles; global: fingers fixed
     chamfer: str = "two_way"         # two_way = the paper's Eq 9; points_to_hand = only its contact -> hand term
     margin: float = 0.0              # m: a contact point costs max(0, distance - margin) (0 = Eq 9 as written)
     w_chamfer: float = 1.0           # Eq 9, in metres
@@ -305,6 +306,8 @@ class HandConfig:
                 raise ConfigError(f"hand.inits: unknown {i!r} ({', '.join(HAND_INITS)})")
         if self.chamfer not in ("two_way", "points_to_hand"):
             raise ConfigError(f"hand.chamfer must be two_way or points_to_hand, got {self.chamfer!r}")
+        if self.refine not in ("all", "global"):
+            raise ConfigError(f"hand.refine must be all or global, got {self.refine!r}")
         if self.mediapipe_depth not in ("stereo", "clean"):
             raise ConfigError(f"hand.mediapipe_depth must be stereo or clean, got {self.mediapipe_depth!r}")
         if not 0 < self.mediapipe_confidence < 1:

@@ -107,7 +107,8 @@ def refine_hands(layer: HandLayer, pose0: torch.Tensor, shape: torch.Tensor, tra
     lo = torch.tensor(lim[1:, :, 0], dtype=dt)
     hi = torch.tensor(lim[1:, :, 1], dtype=dt)
     r6 = torch.tensor(np.concatenate([root_np[..., 0], root_np[..., 1]], -1), dtype=dt, requires_grad=True)
-    eu = torch.tensor(euler_np, dtype=dt, requires_grad=True)
+    fingers = config.refine == "all"     # "global": the fingers stay as initialised
+    eu = torch.tensor(euler_np, dtype=dt, requires_grad=fingers)
     # Adam moves each parameter by about its lr a step: the translation offset is in units of
     # lr_trans / lr metres, so that one step moves the hand by about lr_trans.
     unit = config.lr_trans / config.lr
@@ -116,7 +117,7 @@ def refine_hands(layer: HandLayer, pose0: torch.Tensor, shape: torch.Tensor, tra
     pts, msk = contacts.to(dt), mask
     with torch.no_grad():
         kp0 = layer(pose=pose0.to(dt), shape=sh, trans=t0, return_vertices=False).keypoints
-    opt = torch.optim.Adam([r6, eu, d_t], lr=config.lr)
+    opt = torch.optim.Adam([r6, eu, d_t] if fingers else [r6, d_t], lr=config.lr)
     active = (~keep).to(dt)
     for _ in range(config.iters):
         out = layer(rotmats=_rotmats(rot6d_to_matrix(r6), eu), shape=sh, trans=t0 + unit * d_t)
