@@ -61,7 +61,32 @@ class _Main(click.Group):
             sys.exit(2)
         except KeyboardInterrupt:
             click.echo("interrupted; finished work is committed, re-run the same command to resume", err=True)
-            sys.exit(130)
+            _exit_after_interrupt(130)
+
+
+def _exit_after_interrupt(code: int) -> None:
+    """Exit at once with `code`, skipping the interpreter's finalisation. An interrupt can land mid-frame in a
+    native library (SAPIEN's renderer on lavapipe, icechunk's runtime); finalising their objects then aborted
+    the process (SIGABRT, return code -6 instead of 130, once in four suite runs of tests/test_run.py,
+    2026-12-24). Everything is unwound by now (the stages' `with` blocks committed or rolled back), so only
+    what finalisation would have done is done here: flush, stop our worker processes and a Ray we started."""
+    import multiprocessing
+    import os
+    from pathlib import Path
+
+    if Path(sys.argv[0]).name not in ("contactart", "__main__.py"):  # called in-process (click's CliRunner)
+        sys.exit(code)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # a closed pipe: nothing more to say
+            pass
+    for child in multiprocessing.active_children():
+        child.terminate()
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        ray.shutdown()
+    os._exit(code)
 
 
 @click.group(cls=_Main, context_settings={"help_option_names": ["-h", "--help"]})

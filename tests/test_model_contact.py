@@ -200,6 +200,36 @@ def test_empty_contacts_keep_the_initial_hand_bit_for_bit():
     assert not torch.equal(trans[1], trans0[1])             # the frame with contacts moved
 
 
+@pytest.mark.parametrize("head", ["regression", "diffusion"])
+def test_pos_weight_weights_the_contact_points(head):
+    """contact.pos_weight w: the loss is the mean over valid points with weight w on contact points, 1 elsewhere
+    (w = 1: the plain mean), for the BCE and for L_diff alike (the same draw of t and noise by the seed)."""
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(2, 6, 8, generator=g)
+    contact = torch.tensor([[True, False, False, False, True, False], [False] * 5 + [True]])
+    valid = torch.tensor([[True] * 6, [True] * 4 + [False] * 2])
+    torch.manual_seed(0)
+    plain = ContactHead(8, ContactConfig(head=head)).eval()
+    weighted = ContactHead(8, ContactConfig(head=head, pos_weight=5.0)).eval()
+    weighted.load_state_dict(plain.state_dict())
+    if head == "regression":
+        logit = plain.net(z.transpose(1, 2))[:, 0]
+        per_point = torch.nn.functional.binary_cross_entropy_with_logits(logit, contact.float(), reduction="none")
+    else:
+        x0, gen = contact.float() * 2 - 1, torch.Generator().manual_seed(3)
+        t = torch.randint(0, plain.config.steps, (2,), generator=gen)
+        noise = torch.randn(x0.shape, generator=gen)
+        per_point = (plain.eps(z, q_sample(x0, t, noise, plain.abar), t) - noise) ** 2
+    w = valid.float() * torch.where(contact, 5.0, 1.0)
+    expect = (per_point * w).sum() / w.sum()
+    gen = (lambda: torch.Generator().manual_seed(3))
+    got = weighted.loss(z, contact, valid, generator=gen())
+    assert torch.allclose(got, expect, rtol=1e-5), (got, expect)
+    assert not torch.allclose(plain.loss(z, contact, valid, generator=gen()), expect, rtol=1e-3)
+    with pytest.raises(ConfigError, match="pos_weight"):
+        ContactConfig(head=head, pos_weight=0.0).check()
+
+
 def test_global_refinement_keeps_the_fingers():
     """hand.refine=global moves the hand (rotation and translation) toward the contacts but leaves every finger
     angle as initialised (to 1e-6 rad: the pose goes through Euler angles and back); refine=all moves them."""

@@ -222,6 +222,10 @@ class ContactConfig:
     # contact_dist is exact (`contact_exact`: 3 cm for sets labelled since 2026-12-24, 1 cm before; beyond it
     # a lower bound that called points up to ~7 cm from the hand "in contact"): data.true_contacts refuses more.
     radius: float | None = 0.02
+    # A contact point's weight in L_diff (or the BCE) against 1 for the others. 1 = the paper's plain mean. The
+    # exact 2 cm map is 0.4% of the points (laptop val), and at 1 every head learned little of it (test F1
+    # 3-9%, docs/results.md); > 1 weights the rare class up (measured on val: docs/results.md).
+    pos_weight: float = 1.0
     weight: float = 1.0              # lambda_diff of L = L_pose + lambda_adv L_adv + lambda_diff L_diff (Eq 8)
     hidden: int = 128                # width of the noise (or regression) MLP's hidden layers
     layers: int = 3                  # hidden layers
@@ -251,6 +255,8 @@ class ContactConfig:
             raise ConfigError(f"contact.sample_steps ({self.sample_steps}) must be <= contact.steps ({self.steps})")
         if self.radius is not None and not 0 < self.radius < 0.2:
             raise ConfigError(f"contact.radius must be null or in (0, 0.2) m, got {self.radius}")
+        if not self.pos_weight > 0:
+            raise ConfigError(f"contact.pos_weight must be > 0, got {self.pos_weight}")
         if self.weight < 0 or not 0 < self.threshold < 1:
             raise ConfigError("contact.weight >= 0 and 0 < contact.threshold < 1")
         if not 0 < self.beta_start < self.beta_end < 1:

@@ -150,8 +150,11 @@ class ContactHead(nn.Module):
     def loss(self, z: torch.Tensor, contact: torch.Tensor, valid: torch.Tensor,
              generator: torch.Generator | None = None) -> torch.Tensor:
         """L_diff (Eq 7) or, for `regression`, BCE; means over the valid points. contact (B, N) bool, valid
-        (B, N) bool (the first n_valid points of each cloud; the rest repeat them)."""
+        (B, N) bool (the first n_valid points of each cloud; the rest repeat them). A contact point weighs
+        `contact.pos_weight`, any other valid point 1."""
         w = valid.float()
+        if self.config.pos_weight != 1:
+            w = w * (1 + (self.config.pos_weight - 1) * contact.float())
         if self.head == "regression":
             logit = self.net(z.transpose(1, 2))[:, 0]
             bce = nn.functional.binary_cross_entropy_with_logits(logit, contact.float(), reduction="none")

@@ -21,6 +21,8 @@ train:
 contact:
   head: diffusion             # paper: DDPM with an MLP noise network over [z, x_t, t] (Eq 7)
   weight: 1.0                 # lambda_diff (paper Eq 8: unspecified)
+  pos_weight: 1.0             # a contact point's weight in L_diff / BCE (1 = the paper's plain mean; the 2 cm map
+                              # is 0.4% of the points: docs/results.md measures > 1 on val)
   radius: 0.02                # contact = object point within 2 cm of the hand surface (paper: "a threshold");
                               # at 5 mm only 2-16% of train5's training clouds hold any contact point, ~1.3 each;
                               # at 2 cm 20-74%, 9-16 each (docs/model.md)
@@ -37,6 +39,7 @@ hand:
   inits: [noisy_gt, mediapipe] # GT hand + noise scaled to FrankMocap's 64.3 mm (paper Tab 4); MediaPipe on the RGB
   init_mpjpe: 64.3
   iters: 100                  # Adam steps of the refinement
+  refine: all                 # global rotation, translation and finger angles (global: fingers fixed; docs/results.md)
   chamfer: two_way            # paper Eq 9
   w_chamfer: 1.0
   w_limit: 1.0                # joint limits (ours)
