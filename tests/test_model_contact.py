@@ -222,10 +222,10 @@ def test_pos_weight_weights_the_contact_points(head):
         per_point = (plain.eps(z, q_sample(x0, t, noise, plain.abar), t) - noise) ** 2
     w = valid.float() * torch.where(contact, 5.0, 1.0)
     expect = (per_point * w).sum() / w.sum()
-    gen = (lambda: torch.Generator().manual_seed(3))
-    got = weighted.loss(z, contact, valid, generator=gen())
+    got = weighted.loss(z, contact, valid, generator=torch.Generator().manual_seed(3))
     assert torch.allclose(got, expect, rtol=1e-5), (got, expect)
-    assert not torch.allclose(plain.loss(z, contact, valid, generator=gen()), expect, rtol=1e-3)
+    assert not torch.allclose(plain.loss(z, contact, valid, generator=torch.Generator().manual_seed(3)), expect,
+                              rtol=1e-3)
     with pytest.raises(ConfigError, match="pos_weight"):
         ContactConfig(head=head, pos_weight=0.0).check()
 
