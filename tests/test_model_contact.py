@@ -119,6 +119,26 @@ def test_contact_scores_by_hand():
     assert empty["precision"] == empty["IoU"] == 100.0
 
 
+def test_contact_placement_by_hand():
+    """Two frames: frame 0 has true contacts on part 2, and predictions on part 2 (1 cm away) and part 3 (10 cm
+    away); frame 1 has no true contact and one prediction. Shares by hand."""
+    from contactart_data.model.contact import contact_placement
+
+    pts = torch.zeros(2, 4, 3)
+    pts[0, 1, 0], pts[0, 2, 0] = 0.01, 0.10
+    part = torch.tensor([[2, 2, 3, 3], [2, 2, 2, 2]])
+    true = torch.tensor([[True, False, False, False], [False] * 4])
+    pred = torch.tensor([[False, True, True, False], [True, False, False, False]])
+    got = contact_placement(pred, true, pts, part, near=0.02)
+    assert got["in_contact_frames"] == pytest.approx(200 / 3)
+    assert got["on_contact_part"] == pytest.approx(50.0) and got["near"] == pytest.approx(50.0)
+    assert got["median_mm"] == pytest.approx(10.0)                  # torch's median: the lower of 10 and 100
+    assert got["frames_without_prediction"] == 0.0
+    none = contact_placement(torch.zeros(2, 4, dtype=torch.bool), true, pts, part)
+    assert none["in_contact_frames"] is None and none["median_mm"] is None
+    assert none["frames_without_prediction"] == 100.0
+
+
 def test_chamfer_matches_brute_force():
     g = torch.Generator().manual_seed(0)
     verts = torch.randn(3, 40, 3, generator=g, dtype=torch.float64)
@@ -340,6 +360,18 @@ def test_hand_table_over_seeds(tmp_path, monkeypatch, capsys):
     assert "| laptop | Ours | 12.00 ± 2.83 |" in out and "| laptop | Regression | 10.00 |" in out
     # MPJPE: Init 60/64, Closest 55/59, Ours 50/54 (std 2.83), Regression 50 (one file), GT contacts 51/55
     assert "| MPJPE | 62.0 ± 2.8 | 57.0 ± 2.8 | 52.0 ± 2.8 | 50.0 | 53.0 ± 2.8 |" in out
+    # a file of another category (one eval per category) under the same names: its own rows, laptop's unchanged,
+    # and the mean over the two categories
+    drawer = _hand_results(20.0, 70.0)
+    drawer["categories"] = {"drawer": drawer["categories"]["laptop"]}
+    (tmp_path / "d.json").write_text(json.dumps(drawer))
+    monkeypatch.setattr(sys, "argv", ["hand_table.py", f"Ours={paths[0]},{paths[1]},{tmp_path / 'd.json'}",
+                                      f"Regression={paths[0]},{tmp_path / 'd.json'}"])
+    tool.main()
+    out = capsys.readouterr().out
+    assert "| laptop | Ours | 12.00 ± 2.83 |" in out and "| drawer | Ours | 20.00 |" in out
+    assert "| MPJPE | 62.0 ± 2.8 | 57.0 ± 2.8 | 52.0 ± 2.8 | 50.0 | 53.0 ± 2.8 |" in out
+    assert "| Mean | MPJPE | 71.0 | 66.0 | 61.0 | 60.0 | 62.0 |" in out    # (62 + 80) / 2, ...
 
 
 def test_true_contacts_refuse_a_radius_beyond_the_exact_range():

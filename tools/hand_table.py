@@ -5,7 +5,8 @@ files of the three contact heads.
         Affine=runs/contact-affine/eval-test/results.json Regression=runs/contact-regression/eval-test/results.json
     python tools/hand_table.py Ours=runs/contact/eval-test/results.json,runs/contact-s1/eval-test/results.json ...
 
-Several comma-separated files under one NAME are seeds: each cell is then their mean ± std (sample std).
+Several comma-separated files under one NAME are seeds, or other categories (one `contactart eval --category C`
+each): each cell is the mean ± std (sample std) over the NAME's files that hold that category.
 
 Hand columns: Init and Closest (from the first file: they need no contact head, and every file computes the
 same ones from the same seeded initial hands), then the `predicted` column of each file under its NAME, then
@@ -47,18 +48,35 @@ def main() -> None:
     ap.add_argument("results", nargs="+", metavar="NAME=RESULTS.json[,RESULTS.json...]")
     args = ap.parse_args()
     runs = _load(ap, args.results)
-    cats = [c for c in runs[0][1][0]["categories"] if all(c in r["categories"] for _, rs in runs for r in rs)]
-    first = runs[0][1]
-    seeds = ", ".join(f"{n} {len(rs)}" for n, rs in runs)
-    print(f"Runs (seeds) per head: {seeds}; several: mean ± std over them.\n")
+    # each file holds the categories it was evaluated on (one eval per category is the usual case): a category
+    # is reported when every NAME has at least one file with it, and its cells are over those files
+    by: dict[str, dict[str, list[dict]]] = {}
+    for name, rs in runs:
+        for r in rs:
+            for c in r["categories"]:
+                by.setdefault(c, {n: [] for n, _ in runs})[name].append(r)
+    cats = [c for c, named in by.items() if all(named[n] for n, _ in runs)]
+    seeds = "; ".join(f"{c}: " + ", ".join(f"{n} {len(by[c][n])}" for n, _ in runs) for c in cats)
+    print(f"Runs (seeds) per category and head: {seeds}; several: mean ± std over them.\n")
     print("Contact map, per point (%), test split:\n")
     print("| Category | Head | precision | recall | F1 | IoU |\n|---|---|---|---|---|---|")
     for c in cats:
-        for name, rs in runs:
-            sc = [r["categories"][c]["contact"] for r in rs]
+        for name, _ in runs:
+            sc = [r["categories"][c]["contact"] for r in by[c][name]]
             print(f"| {c} | {name} | " + " | ".join(_fmt([x[k] for x in sc], 2) for k in ("precision", "recall",
                                                                                         "F1", "IoU")) + " |")
-    settings = list(first[0]["categories"][cats[0]]["hands"]["settings"]) if cats else []
+    placed = [c for c in cats if all("placement" in r["categories"][c]["contact"] for n, _ in runs for r in by[c][n])]
+    if placed:
+        print("\nWhere the predicted contact points lie (%, mm; model.contact.contact_placement):\n")
+        keys = ("in_contact_frames", "on_contact_part", "near", "median_mm", "frames_without_prediction")
+        print("| Category | Head | in frames with contacts | on a part in contact | within the radius of a true "
+              "point | median distance to one (mm) | contact frames without a prediction |\n|---|---|---|---|---|---|---|")
+        for c in placed:
+            for name, _ in runs:
+                pl = [r["categories"][c]["contact"]["placement"] for r in by[c][name]]
+                cells = [_fmt([x[k] for x in pl], 1) if all(x[k] is not None for x in pl) else "-" for k in keys]
+                print(f"| {c} | {name} | " + " | ".join(cells) + " |")
+    settings = list(by[cats[0]][runs[0][0]][0]["categories"][cats[0]]["hands"]["settings"]) if cats else []
     for init in settings:
         cols = ["Init", "Closest"] + [n for n, _ in runs] + ["GT contacts"]
         print(f"\nHands, initial hand `{init}` (mm, camera frame, mean over frames with contacts; Init, Closest "
@@ -68,11 +86,12 @@ def main() -> None:
         print("|---|---|" + "---|" * (len(cols) + 1))
         mean: dict[tuple[str, str], list[list[float]]] = {}
         for c in cats:
+            first = by[c][runs[0][0]]
             base = [r["categories"][c]["hands"]["settings"][init]["columns"] for r in first]
             for i, m in enumerate(METRICS):
                 vals = [[b["init"]["contact"][m] for b in base], [b["closest"]["contact"][m] for b in base]]
                 vals += [[r["categories"][c]["hands"]["settings"][init]["columns"]["predicted"]["contact"][m]
-                          for r in rs] for _, rs in runs]
+                          for r in by[c][name]] for name, _ in runs]
                 vals.append([b["gt_contacts"]["contact"][m] for b in base])
                 for col, v in zip(cols, vals, strict=True):
                     mean.setdefault((m, col), []).append(v)
@@ -87,7 +106,6 @@ def main() -> None:
                 # the mean over categories of each column's per-category mean over seeds
                 vals = [statistics.mean(statistics.mean(v) for v in mean[(m, col)]) for col in cols]
                 print(f"| {'Mean' if i == 0 else ''} | {m} | " + " | ".join(f"{v:.1f}" for v in vals) + " | |")
-
 
 if __name__ == "__main__":
     main()

@@ -231,5 +231,40 @@ def contact_scores(pred: torch.Tensor, true: torch.Tensor, valid: torch.Tensor |
             "pred_points": tp + fp}
 
 
-__all__ = ["TRAINED_HEADS", "ContactHead", "alphas_cumprod", "contact_scores", "noise_schedule", "q_sample",
+def contact_placement(pred: torch.Tensor, true: torch.Tensor, points: torch.Tensor, part: torch.Tensor,
+                      near: float = 0.02) -> dict[str, float | None]:
+    """Where the predicted contact points lie, against the true ones (issue 16's "contacts predicted on the wrong
+    part"). pred, true (B, N) bool (already restricted to valid points), points (B, N, 3) m, part (B, N) int (the
+    true slot of each point). Returns shares in %, None where there is nothing to share:
+
+    - in_contact_frames: of the predicted points, those in frames that have a true contact point;
+    - on_contact_part: of those, the ones on a part (slot) that holds a true contact point in their frame;
+    - near: of those, the ones within `near` m of a true contact point of their frame;
+    - median_mm: their median distance to the nearest true contact point of their frame (mm);
+    - frames_without_prediction: of the frames with true contacts, those with no predicted point."""
+    has_true = true.any(-1)                                              # (B,)
+    n_pred = int(pred.sum())
+    in_frames = pred & has_true[:, None]
+    n_in = int(in_frames.sum())
+    on_part = near_n = 0
+    dists: list[torch.Tensor] = []
+    for i in torch.nonzero(in_frames.any(-1))[:, 0].tolist():
+        p, q = points[i][in_frames[i]], points[i][true[i]]
+        parts = torch.unique(part[i][true[i]])
+        on_part += int(torch.isin(part[i][in_frames[i]], parts).sum())
+        d = torch.cdist(p.double(), q.double()).min(-1).values
+        near_n += int((d <= near).sum())
+        dists.append(d)
+
+    def share(a: int, b: int) -> float | None:
+        return 100.0 * a / b if b else None
+
+    n_frames = int(has_true.sum())
+    return {"in_contact_frames": share(n_in, n_pred), "on_contact_part": share(on_part, n_in),
+            "near": share(near_n, n_in),
+            "median_mm": float(torch.cat(dists).median()) * 1000 if dists else None,
+            "frames_without_prediction": share(int((has_true & ~pred.any(-1)).sum()), n_frames)}
+
+
+__all__ = ["TRAINED_HEADS", "ContactHead", "alphas_cumprod", "contact_placement", "contact_scores", "noise_schedule", "q_sample",
            "time_embedding"]

@@ -28,7 +28,7 @@ from contactart_data.model.config import (
     PoseConfig,
     config_from_dict,
 )
-from contactart_data.model.contact import contact_scores
+from contactart_data.model.contact import contact_placement, contact_scores
 from contactart_data.model.data import Samples, load_samples, true_contacts, valid_points
 from contactart_data.model.estimator import PartPoseNet, predict, recover_poses, slot_members
 from contactart_data.model.metrics import MIN_POINTS, TABLE_METRICS, average_row, pair_metrics, summarise
@@ -122,8 +122,10 @@ def evaluate_samples(net: PartPoseNet, mean_box: torch.Tensor, config: ModelConf
         contact_map = torch.cat(maps)
         t = samples.tensors
         valid = valid_points(t)
-        report["contact"] = contact_scores(contact_map > config.contact.threshold,
-                                           true_contacts(t, config.contact.radius), valid)
+        pred, true = contact_map > config.contact.threshold, true_contacts(t, config.contact.radius)
+        report["contact"] = contact_scores(pred, true, valid)
+        report["contact"]["placement"] = contact_placement(pred & valid, true & valid, t["points"], t["seg_slot"],
+                                                               config.contact.radius or 0.02)
         if keep is not None:
             keep["contact_map"] = contact_map
     return report
