@@ -250,6 +250,29 @@ def test_pos_weight_weights_the_contact_points(head):
         ContactConfig(head=head, pos_weight=0.0).check()
 
 
+def test_hand_proximity_feature():
+    """contact.hand_feature: one more channel for the contact head, each point's distance to the nearest point
+    segmented as hand over HAND_REACH, clipped to 1 (1 everywhere without a hand point); a bad value refused."""
+    from contactart_data.model.estimator import HAND_REACH, build_net, hand_proximity
+
+    pts = torch.tensor([[[0.0, 0, 0], [0.03, 0, 0], [0.0, 0.04, 0], [0.5, 0, 0]]])
+    seg = torch.zeros(1, 4, 4)
+    seg[0, 0, 1] = 5.0                                               # point 0 is hand, the rest background
+    got = hand_proximity(pts, seg)
+    assert torch.allclose(got, torch.tensor([[0.0, 0.03 / HAND_REACH, 0.04 / HAND_REACH, 1.0]]))
+    assert torch.equal(hand_proximity(pts, torch.zeros(1, 4, 4)), torch.ones(1, 4))
+    for flag, extra in ((False, 0), (True, 1)):
+        net = build_net(ModelConfig(contact=ContactConfig(head="diffusion", hand_feature=flag)).check(), 2).eval()
+        x = torch.randn(2, 64, 3, generator=torch.Generator().manual_seed(0)) * 0.1
+        with torch.no_grad():
+            out = net(x)
+        assert out["point_feat"].shape[-1] == net.backbone.point_channels + extra
+        if flag:                                                     # the estimator's own segmentation
+            assert torch.equal(out["point_feat"][..., -1], hand_proximity(x, out["seg_logits"]))
+    with pytest.raises(ConfigError, match="hand_feature"):
+        ContactConfig(head="diffusion", hand_feature=3).check()
+
+
 def test_global_refinement_keeps_the_fingers():
     """hand.refine=global moves the hand (rotation and translation) toward the contacts but leaves every finger
     angle as initialised (to 1e-6 rad: the pose goes through Euler angles and back); refine=all moves them."""

@@ -226,6 +226,11 @@ class ContactConfig:
     # exact 2 cm map is 0.4% of the points (laptop val), and at 1 every head learned little of it (test F1
     # 3-9%, docs/results.md); > 1 weights the rare class up (measured on val: docs/results.md).
     pos_weight: float = 1.0
+    # Also condition the head on each point's distance to the nearest point the estimator segments as hand
+    # (model.estimator.hand_proximity, one more channel beside z; detached). Not in the paper (z alone). Why: on
+    # train5-laptop val the rule "object points within 3 cm of a hand point" (true segmentation) scores F1 51.5%
+    # against the 2 cm map, the heads on z alone 3-8% (docs/results.md).
+    hand_feature: bool = False
     weight: float = 1.0              # lambda_diff of L = L_pose + lambda_adv L_adv + lambda_diff L_diff (Eq 8)
     hidden: int = 128                # width of the noise (or regression) MLP's hidden layers
     layers: int = 3                  # hidden layers
@@ -255,6 +260,8 @@ class ContactConfig:
             raise ConfigError(f"contact.sample_steps ({self.sample_steps}) must be <= contact.steps ({self.steps})")
         if self.radius is not None and not 0 < self.radius < 0.2:
             raise ConfigError(f"contact.radius must be null or in (0, 0.2) m, got {self.radius}")
+        if not isinstance(self.hand_feature, bool):
+            raise ConfigError(f"contact.hand_feature must be true or false, got {self.hand_feature!r}")
         if not self.pos_weight > 0:
             raise ConfigError(f"contact.pos_weight must be > 0, got {self.pos_weight}")
         if self.weight < 0 or not 0 < self.threshold < 1:

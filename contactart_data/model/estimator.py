@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from contactart_data.conventions.slots import SEG_FIRST_PART
+from contactart_data.conventions.slots import SEG_FIRST_PART, SEG_HAND
 from contactart_data.model.config import ContactConfig, LossConfig, ModelConfig, NetConfig, PoseConfig
 from contactart_data.model.contact import ContactHead
 from contactart_data.model.geometry import (
@@ -30,6 +30,9 @@ from contactart_data.model.geometry import (
     scale_translation,
 )
 from contactart_data.model.pointnet2 import PointNet2
+
+# m: contact.hand_feature's range. The 2 cm contact map lies well inside it; beyond 10 cm a point is "far".
+HAND_REACH = 0.1
 
 
 def _head(c_in: int, hidden: int, c_out: int) -> nn.Sequential:
@@ -54,7 +57,8 @@ class PartPoseNet(nn.Module):
                                        nn.Linear(net.rot_hidden, 6 * num_slots))
                          if rotation_head else None)
         # The contact prior (paper Sec 4.3) on the per-point features: its loss reaches the backbone (Eq 8).
-        self.contact = (ContactHead(c, contact) if contact is not None and contact.head != "none" else None)
+        self.contact = (ContactHead(c + int(contact.hand_feature), contact)
+                        if contact is not None and contact.head != "none" else None)
 
     def forward(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
         x = points - points.mean(1, keepdim=True)
@@ -66,8 +70,18 @@ class PartPoseNet(nn.Module):
         if self.rot_head is not None:
             out["rot6d"] = self.rot_head(glob).reshape(b, self.num_slots, 6)
         if self.contact is not None:
+            if self.contact.config.hand_feature:
+                feats = torch.cat([feats, hand_proximity(points, out["seg_logits"].detach())[..., None]], -1)
             out["point_feat"] = feats                                  # (B, N, C): the contact head's condition
         return out
+
+
+def hand_proximity(points: torch.Tensor, seg_logits: torch.Tensor, reach: float = HAND_REACH) -> torch.Tensor:
+    """(B, N) in [0, 1]: each point's distance to the nearest point the segmentation calls hand, over `reach` m
+    and clipped to 1 (1 also where no point is hand). points (B, N, 3) m, seg_logits (B, N, 2 + P)."""
+    hand = seg_logits.argmax(-1) == SEG_HAND
+    d = torch.cdist(points.float(), points.float()).masked_fill(~hand[:, None, :], float("inf")).amin(-1)
+    return (d / reach).clamp(max=1.0).to(points.dtype)
 
 
 def build_net(config: ModelConfig, num_slots: int) -> PartPoseNet:
