@@ -20,6 +20,7 @@ from contactart_data.conventions.slots import SEG_FIRST_PART, SEG_HAND  # noqa: 
 from contactart_data.errors import ContactArtError  # noqa: E402
 from contactart_data.model.contact import contact_scores  # noqa: E402
 from contactart_data.model.data import load_samples, true_contacts, valid_points  # noqa: E402
+from contactart_data.model.estimator import hand_distance  # noqa: E402
 
 RADII = (0.005, 0.01, 0.015, 0.02, 0.03, 0.05)
 
@@ -45,8 +46,7 @@ def main() -> None:
     valid = valid_points(t)
     pts, seg = t["points"].float(), t["seg_slot"]
     hand, obj = (seg == SEG_HAND) & valid, (seg >= SEG_FIRST_PART) & valid
-    d = torch.stack([torch.cdist(p[None], p[None])[0].masked_fill(~h[None], float("inf")).amin(-1)
-                     for p, h in zip(pts, hand, strict=True)])
+    d = torch.cat([hand_distance(p[None], h[None]) for p, h in zip(pts, hand, strict=True)])  # a cloud at a time
     print(f"{args.dataset} @ {args.at or 'main'} {args.category} {args.split} ({args.depth}, {args.points} points): "
           f"{len(pts)} clouds, {int(true.sum())} true contact points at {args.radius * 100:g} cm, "
           f"{float(hand.sum(-1).float().mean()):.0f} hand points per cloud\n")

@@ -97,16 +97,18 @@ def main() -> None:
         print(f"| {name} | {a.mean():.1f} | {e['MPVPE'].mean():.1f} | {e['PA-MPJPE'].mean():.1f} | "
               f"{(a < b).mean():.2f} | +{(a - b).max():.1f} | {time.perf_counter() - tic:.0f} |", flush=True)
         rises.append((name, a, pose, trans))
-    n_c = m.sum(-1).numpy()
-    for name, a, pose, trans in rises if args.worst else []:
-        # where the error sits: the wrist (keypoint 0) position, and the hand's spread of contact points
-        kp = layer(pose=pose.float(), shape=sh, trans=trans.float(), return_vertices=False).keypoints
+    if args.worst:
+        # where the error sits: the wrist (keypoint 0) position, and the spread of each frame's contact points
+        n_c = m.sum(-1).numpy()
         kp_true = layer(pose=truth[1], shape=sh, trans=truth[2], return_vertices=False).keypoints
         kp_init = layer(pose=p0, shape=sh, trans=t0, return_vertices=False).keypoints
         wrist0 = (kp_init[:, 0] - kp_true[:, 0]).norm(dim=-1).numpy() * 1000
-        wrist1 = (kp[:, 0] - kp_true[:, 0]).norm(dim=-1).numpy() * 1000
-        spread = torch.stack([(c[i][m[i]] - c[i][m[i]].mean(0)).norm(dim=-1).max() * 1000 for i in range(len(c))]).numpy()
+        spread = torch.stack([(c[i][m[i]] - c[i][m[i]].mean(0)).norm(dim=-1).max() * 1000
+                              for i in range(len(c))]).numpy()
         b = before["MPJPE"]
+    for name, a, pose, trans in rises if args.worst else []:
+        kp = layer(pose=pose.float(), shape=sh, trans=trans.float(), return_vertices=False).keypoints
+        wrist1 = (kp[:, 0] - kp_true[:, 0]).norm(dim=-1).numpy() * 1000
         print(f"\n{name}: the {args.worst} largest rises (MPJPE mm; wrist error mm; contact points and their "
               f"largest distance from their centroid, mm); median over all frames: {int(np.median(n_c))} points, "
               f"{float(np.median(spread)):.0f} mm spread\n")

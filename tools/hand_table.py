@@ -107,5 +107,6 @@ def main() -> None:
                 vals = [statistics.mean(statistics.mean(v) for v in mean[(m, col)]) for col in cols]
                 print(f"| {'Mean' if i == 0 else ''} | {m} | " + " | ".join(f"{v:.1f}" for v in vals) + " | |")
 
+
 if __name__ == "__main__":
     main()

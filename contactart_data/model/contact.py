@@ -266,5 +266,5 @@ def contact_placement(pred: torch.Tensor, true: torch.Tensor, points: torch.Tens
             "frames_without_prediction": share(int((has_true & ~pred.any(-1)).sum()), n_frames)}
 
 
-__all__ = ["TRAINED_HEADS", "ContactHead", "alphas_cumprod", "contact_placement", "contact_scores", "noise_schedule", "q_sample",
-           "time_embedding"]
+__all__ = ["TRAINED_HEADS", "ContactHead", "alphas_cumprod", "contact_placement", "contact_scores", "noise_schedule",
+           "q_sample", "time_embedding"]

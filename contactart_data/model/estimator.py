@@ -76,11 +76,16 @@ class PartPoseNet(nn.Module):
         return out
 
 
+def hand_distance(points: torch.Tensor, hand: torch.Tensor) -> torch.Tensor:
+    """(B, N) m: each point's distance to the nearest point of its cloud marked in `hand` (B, N) bool (inf where
+    none is). points (B, N, 3) m; memory B x N x N floats."""
+    return torch.cdist(points.float(), points.float()).masked_fill(~hand[:, None, :], float("inf")).amin(-1)
+
+
 def hand_proximity(points: torch.Tensor, seg_logits: torch.Tensor, reach: float = HAND_REACH) -> torch.Tensor:
     """(B, N) in [0, 1]: each point's distance to the nearest point the segmentation calls hand, over `reach` m
     and clipped to 1 (1 also where no point is hand). points (B, N, 3) m, seg_logits (B, N, 2 + P)."""
-    hand = seg_logits.argmax(-1) == SEG_HAND
-    d = torch.cdist(points.float(), points.float()).masked_fill(~hand[:, None, :], float("inf")).amin(-1)
+    d = hand_distance(points, seg_logits.argmax(-1) == SEG_HAND)
     return (d / reach).clamp(max=1.0).to(points.dtype)
 
 
