@@ -250,6 +250,30 @@ def test_pos_weight_weights_the_contact_points(head):
         ContactConfig(head=head, pos_weight=0.0).check()
 
 
+def test_seg_hand_weights_the_hand_points_in_the_segmentation_loss():
+    """loss.seg_hand w: the segmentation CE is the weighted mean with weight w on hand points (label SEG_HAND) and
+    1 elsewhere; w = 1 is the plain CE the paper writes. NOCS is untouched."""
+    from contactart_data.conventions.slots import SEG_HAND
+    from contactart_data.model.config import LossConfig
+    from contactart_data.model.estimator import pose_loss
+
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 7, 5, generator=g)                           # 2 clouds, 7 points, 5 classes
+    seg = torch.tensor([[0, 1, 1, 2, 3, 4, 2], [1, 0, 0, 0, 2, 3, 4]])
+    out = {"seg_logits": logits, "nocs": torch.rand(2, 7, 3, 3, generator=g)}
+    batch = {"seg_slot": seg, "nocs": torch.rand(2, 7, 3, generator=g)}
+    per_point = torch.nn.functional.cross_entropy(logits.reshape(-1, 5), seg.reshape(-1), reduction="none")
+    w = torch.where(seg.reshape(-1) == SEG_HAND, 6.0, 1.0)
+    _, plain = pose_loss(out, batch, LossConfig())
+    _, weighted = pose_loss(out, batch, LossConfig(seg_hand=6.0))
+    assert plain["seg"] == pytest.approx(float(per_point.mean()), rel=1e-6)
+    assert weighted["seg"] == pytest.approx(float((per_point * w).sum() / w.sum()), rel=1e-6)
+    assert abs(weighted["seg"] - plain["seg"]) > 1e-3
+    assert weighted["nocs"] == plain["nocs"]
+    with pytest.raises(ConfigError, match="seg_hand"):
+        LossConfig(seg_hand=-1.0).check()
+
+
 def test_hand_proximity_feature():
     """contact.hand_feature: one more channel for the contact head, each point's distance to the nearest point
     segmented as hand over HAND_REACH, clipped to 1 (1 everywhere without a hand point); a bad value refused."""

@@ -81,9 +81,14 @@ class LossConfig:
     seg: float = 1.0
     rot: float = 1.0
     nocs: float = 1.0
+    # The hand class's weight in the segmentation CE (1 = the paper's plain CE). The cropped clouds hold few hand
+    # points (val, points with contacts: ~63 of 1024 on laptop, ~9 on drawer), and with 1 the estimator segments
+    # 0% of drawer's and 29% of laptop's hand points as hand (runs/cx-s0, docs/results.md), so the contact
+    # heads' features hardly see the hand they touch.
+    seg_hand: float = 1.0
 
     def check(self) -> LossConfig:
-        for k in ("seg", "rot", "nocs"):
+        for k in ("seg", "rot", "nocs", "seg_hand"):
             if getattr(self, k) < 0:
                 raise ConfigError(f"loss.{k} must be >= 0, got {getattr(self, k)}")
         return self

@@ -99,8 +99,12 @@ def pose_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], weig
     lambda_seg CE(seg) + lambda_rot |r - r*|_2 over the instance's slots + lambda_nocs |n - n*|_2 over object
     points (seg_slot >= 2: the hand is label 1 here, not background, model-spec §1.5)."""
     seg = batch["seg_slot"]
-    l_seg = nn.functional.cross_entropy(out["seg_logits"].reshape(-1, out["seg_logits"].shape[-1]),
-                                        seg.reshape(-1))
+    logits = out["seg_logits"].reshape(-1, out["seg_logits"].shape[-1])
+    class_weight = None
+    if weights.seg_hand != 1.0:   # hand points weigh seg_hand in the (weighted-mean) CE; 1 = the paper's plain CE
+        class_weight = torch.ones(logits.shape[-1], dtype=logits.dtype, device=logits.device)
+        class_weight[SEG_HAND] = weights.seg_hand
+    l_seg = nn.functional.cross_entropy(logits, seg.reshape(-1), weight=class_weight)
     obj = seg >= SEG_FIRST_PART
     slot = (seg - SEG_FIRST_PART).clamp_min(0)
     nocs = out["nocs"].gather(2, slot[..., None, None].expand(-1, -1, 1, 3)).squeeze(2)   # (B, N, 3)

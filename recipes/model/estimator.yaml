@@ -27,6 +27,7 @@ loss:                         # paper Eq 1 (CE + L2 6D + L2 NOCS on object point
   seg: 1.0
   rot: 1.0
   nocs: 1.0
+  seg_hand: 1.0               # the hand class's weight in the CE (1 = the paper's plain CE; config.py says why > 1)
 train:
   seed: 0
   batch_size: 16              # ours
