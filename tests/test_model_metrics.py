@@ -158,3 +158,24 @@ def test_umeyama_recovers_scale_and_translation_to_under_a_mm():
     r3, s3, t3, inl = ransac_umeyama(nocs, bad, 64, 0.01, torch.Generator().manual_seed(0))
     assert float((t3 - t).norm()) < 1e-3 and rotation_error_deg(r3.numpy(), rot.numpy()) < 0.1
     assert int(inl.sum()) == len(nocs) - len(nocs[::5])
+
+
+def test_mean_rotation_baseline_of_tools():
+    """tools/mean_rotation.py (docs/results.md, issue 14's no-network rotation baseline): the chordal mean of
+    rotations spread symmetrically about R0 is R0, and always a proper rotation."""
+    import importlib.util
+    from pathlib import Path
+
+    from scipy.spatial.transform import Rotation
+
+    path = Path(__file__).parents[1] / "tools" / "mean_rotation.py"
+    spec = importlib.util.spec_from_file_location("mean_rotation", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    r0 = Rotation.from_euler("xyz", [30, -50, 110], degrees=True).as_matrix()
+    turns = Rotation.from_rotvec(np.array([[0, 0, 0.7], [0, 0, -0.7], [0.4, 0, 0], [-0.4, 0, 0]])).as_matrix()
+    got = tool.mean_rotation(torch.from_numpy(r0 @ turns))
+    assert np.allclose(got, r0, atol=1e-9)
+    spread = torch.from_numpy(Rotation.random(50, random_state=1).as_matrix())
+    m = tool.mean_rotation(spread)
+    assert np.allclose(m @ m.T, np.eye(3), atol=1e-9) and np.linalg.det(m) == pytest.approx(1.0)
