@@ -53,7 +53,10 @@ def main() -> None:
         from contactart_data.model.checkpoint import load_checkpoint
         from contactart_data.model.evaluate import evaluate_samples
 
-        net, box, cfg, _ = load_checkpoint(args.checkpoint)
+        try:
+            net, box, cfg, _ = load_checkpoint(args.checkpoint)
+        except ContactArtError as exc:
+            sys.exit(f"error: {exc}")
         keep: dict[str, torch.Tensor] = {}
         evaluate_samples(net, box, cfg, s, keep=keep)
         seg, source = keep["seg"], f"the segmentation of {args.checkpoint}"
