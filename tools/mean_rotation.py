@@ -1,6 +1,6 @@
 """A rotation baseline with no network (issue 14's "say why"): each slot's rotation predicted as the training
 split's mean rotation of that slot in the camera frame (the chordal mean, projected to SO(3)), scored by the
-same R_err as `contactart eval` over the same (frame, slot) pairs (visible, >= MIN_POINTS points). An estimator
+same R_err as `contactart eval` over the same (frame, slot) pairs (`evaluate.evaluated_pairs`). An estimator
 whose R_err is near this one has learned the camera's usual view of the category and little of the cloud.
 
     .venv/bin/python tools/mean_rotation.py data/train5 --at v1 [--split test] [--results runs/estimator/eval-test/results.json]
@@ -23,8 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from contactart_data.conventions.categories import CATEGORIES  # noqa: E402
 from contactart_data.errors import ContactArtError  # noqa: E402
 from contactart_data.model.data import load_samples  # noqa: E402
-from contactart_data.model.evaluate import slot_point_counts  # noqa: E402
-from contactart_data.model.metrics import MIN_POINTS, rotation_error_deg  # noqa: E402
+from contactart_data.model.evaluate import evaluated_pairs  # noqa: E402
+from contactart_data.model.metrics import rotation_error_deg  # noqa: E402
 
 
 def mean_rotation(rot: torch.Tensor) -> np.ndarray:
@@ -42,7 +42,8 @@ def main() -> None:
     ap.add_argument("--results", default=None, help="a contactart eval results.json to print beside")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    ours = json.loads(Path(args.results).read_text())["categories"] if args.results else {}
+    results = json.loads(Path(args.results).read_text()) if args.results else None
+    ours = results["categories"] if results else {}
     print(f"| category | pairs | mean-rotation R_err (deg) | median |{' eval R_err |' if ours else ''}\n"
           f"|---|---|---|---|{'---|' if ours else ''}")
     errs_all = []
@@ -55,7 +56,7 @@ def main() -> None:
                 continue
             sys.exit(f"error: {exc}")
         tr, te = train.tensors, test.tensors
-        pairs = te["slot_valid"] & te["slot_visible"] & (slot_point_counts(te) >= MIN_POINTS)
+        pairs = evaluated_pairs(te)
         errs = []
         for k in range(pairs.shape[1]):
             if not pairs[:, k].any():
@@ -68,7 +69,7 @@ def main() -> None:
         extra = f" {ours[cat]['R_err']:.2f} |" if cat in ours else (" - |" if ours else "")
         print(f"| {cat} | {len(e)} | {e.mean():.2f} | {np.median(e):.2f} |{extra}")
     if errs_all:
-        avg = f" {json.loads(Path(args.results).read_text())['Average']['R_err']:.2f} |" if ours else ""
+        avg = f" {results['Average']['R_err']:.2f} |" if results else ""
         print(f"| Average | | {np.mean(errs_all):.2f} | |{avg}")
 
 

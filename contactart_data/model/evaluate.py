@@ -63,12 +63,16 @@ def true_slot_mask(batch: dict[str, torch.Tensor]) -> torch.Tensor:
     return batch["slot_valid"] & (slot_point_counts(batch) >= MIN_POINTS)
 
 
+def evaluated_pairs(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(B, P) bool: the (frame, slot) pairs the metrics score, the visible slots seen in >= MIN_POINTS points."""
+    return batch["slot_valid"] & batch["slot_visible"] & (slot_point_counts(batch) >= MIN_POINTS)
+
+
 def _pairs(res: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-    """Per-(frame, slot) errors of the slots seen in >= MIN_POINTS points, with the slot index of each pair;
-    `few_points` counts the visible slots left out."""
-    counts = slot_point_counts(batch)
+    """Per-(frame, slot) errors of the `evaluated_pairs`, with the slot index of each pair; `few_points` counts
+    the visible slots left out."""
     visible = batch["slot_valid"] & batch["slot_visible"]
-    m = visible & (counts >= MIN_POINTS)
+    m = evaluated_pairs(batch)
     d = lambda x: x[m].double().numpy()  # noqa: E731
     out = pair_metrics(d(res["rot"]), d(res["center"]), d(res["boxes"]), d(batch["part_rot"]),
                        d(batch["part_center"]), d(batch["boxes"]))
