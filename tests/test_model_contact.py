@@ -220,6 +220,37 @@ def test_empty_contacts_keep_the_initial_hand_bit_for_bit():
     assert not torch.equal(trans[1], trans0[1])             # the frame with contacts moved
 
 
+def test_refinement_objective_at_the_initial_hand_and_after_refining():
+    """refinement_objective is the loss refine_hands minimises: at the initial hand (no init term) it is
+    w_chamfer * Chamfer + w_limit * limits, checked against chamfer() directly; after refining it is lower on
+    every frame; and, with no contact points, a hand shifted by a known offset costs w_init * |offset|^2 / (5 cm)^2."""
+    from contactart_data.hand.layer import HandLayer
+    from contactart_data.model.hand_refine import INIT_SIGMA, refinement_objective
+
+    layer = HandLayer()
+    g = torch.Generator().manual_seed(2)
+    pose0 = torch.zeros(2, 48)
+    pose0[:, 3:] = 0.05 * torch.rand(2, 45, generator=g)          # inside the joint limits
+    trans0 = torch.tensor([[0.0, 0.0, 0.5], [0.1, 0.0, 0.6]])
+    shape = torch.zeros(2, 10)
+    verts0 = pose_hands(layer, pose0, shape, trans0)[0]
+    pts = verts0[:, ::131] + 0.02
+    mask = torch.ones(pts.shape[:2], dtype=torch.bool)
+    cfg = HandConfig(iters=20)
+    j0 = refinement_objective(layer, pose0, trans0, shape, pose0, trans0, pts, mask, cfg)
+    cd = chamfer(verts0, pts, mask, cfg.chamfer, cfg.margin).double().numpy()
+    np.testing.assert_allclose(j0, cfg.w_chamfer * cd, rtol=1e-5)
+    pose, trans = refine_hands(layer, pose0, shape, trans0, pts, mask, cfg)
+    j1 = refinement_objective(layer, pose, trans, shape, pose0, trans0, pts, mask, cfg)
+    assert (j1 < j0).all(), (j0, j1)
+    off = torch.tensor([0.03, 0.0, 0.0])
+    none = torch.zeros_like(mask)                                  # no contact points: Chamfer 0
+    ja = refinement_objective(layer, pose0, trans0 + off, shape, pose0, trans0, pts, none, cfg)
+    jb = refinement_objective(layer, pose0, trans0, shape, pose0, trans0, pts, none, cfg)
+    np.testing.assert_allclose(jb, 0.0, atol=1e-12)
+    np.testing.assert_allclose(ja, cfg.w_init * 0.03 ** 2 / INIT_SIGMA ** 2, rtol=1e-4)
+
+
 @pytest.mark.parametrize("head", ["regression", "diffusion"])
 def test_pos_weight_weights_the_contact_points(head):
     """contact.pos_weight w: the loss is the mean over valid points with weight w on contact points, 1 elsewhere

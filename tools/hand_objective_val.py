@@ -11,6 +11,10 @@ Prints, per variant, MPJPE / MPVPE / PA-MPJPE (mm, means over the frames with co
 frames whose MPJPE fell, and the largest rise on one frame. An empty variant is the config's default.
 `--worst N` then lists, per variant, the N frames whose MPJPE rose most (initial and refined MPJPE, the wrist's
 error, the frame's contact points and their spread) and how the frames that rose differ from the others.
+`--landscape` evaluates the refinement's own objective at the initial, the refined and the true hand of each
+frame, and splits the frames whose MPJPE rose into those where the objective scores the refined hand below the
+truth (the objective's minimum is not the true hand: no optimiser fixes them) and those where it scores the
+truth lower (the optimiser stopped above a better hand: a local minimum or too few iterations).
 """
 
 from __future__ import annotations
@@ -32,7 +36,13 @@ from contactart_data.model.config import load_config  # noqa: E402
 from contactart_data.model.data import load_samples, true_contacts  # noqa: E402
 from contactart_data.model.evaluate import valid_points  # noqa: E402
 from contactart_data.model.hand_eval import _points_where  # noqa: E402
-from contactart_data.model.hand_refine import calibrate_noise, hand_errors, noisy_hands, refine_hands  # noqa: E402
+from contactart_data.model.hand_refine import (  # noqa: E402
+    calibrate_noise,
+    hand_errors,
+    noisy_hands,
+    refine_hands,
+    refinement_objective,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -56,6 +66,8 @@ def main() -> None:
     ap.add_argument("--split", default="val")
     ap.add_argument("--variant", action="append", default=None, help="comma-separated hand.KEY=VALUE (repeatable)")
     ap.add_argument("--worst", type=int, default=0, help="per variant, list the N frames whose MPJPE rose most")
+    ap.add_argument("--landscape", action="store_true",
+                    help="the objective at the initial, refined and true hands (see above)")
     ap.add_argument("--config", default=str(REPO / "recipes" / "model" / "contact.yaml"))
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -97,6 +109,16 @@ def main() -> None:
         print(f"| {name} | {a.mean():.1f} | {e['MPVPE'].mean():.1f} | {e['PA-MPJPE'].mean():.1f} | "
               f"{(a < b).mean():.2f} | +{(a - b).max():.1f} | {time.perf_counter() - tic:.0f} |", flush=True)
         rises.append((name, a, pose, trans))
+        if args.landscape:
+            fr = (free, free_m) if use_free else (None, None)
+            j = {k: refinement_objective(layer, ph, th, sh, p0, t0, c, m, h, *fr)
+                 for k, (ph, th) in {"init": (p0, t0), "refined": (pose, trans), "truth": truth[1:3]}.items()}
+            rose, prefers = a > b, j["refined"] <= j["truth"]
+            print(f"|   landscape: objective init {np.median(j['init']):.4g}, refined {np.median(j['refined']):.4g}, "
+                  f"truth {np.median(j['truth']):.4g} (medians); refined <= truth on {prefers.mean():.2f} of the "
+                  f"frames; of the {int(rose.sum())} that rose, {int((rose & prefers).sum())} where the objective "
+                  f"prefers the refined hand to the truth, {int((rose & ~prefers).sum())} where the optimiser "
+                  f"stopped above the truth; refined > init on {(j['refined'] > j['init']).mean():.2f} |", flush=True)
     if args.worst:
         # where the error sits: the wrist (keypoint 0) position, and the spread of each frame's contact points
         n_c = m.sum(-1).numpy()

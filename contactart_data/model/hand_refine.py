@@ -89,6 +89,40 @@ def pose_hands(layer: HandLayer, pose: torch.Tensor, shape: torch.Tensor, trans:
     return out.vertices, out.keypoints
 
 
+def _objective(verts: torch.Tensor, keypoints: torch.Tensor, euler: torch.Tensor, kp0: torch.Tensor,
+               contacts: torch.Tensor, mask: torch.Tensor, config: HandConfig, lo: torch.Tensor, hi: torch.Tensor,
+               free: torch.Tensor | None, free_mask: torch.Tensor | None) -> torch.Tensor:
+    """(B,) the module docstring's L for posed hands (verts (B, V, 3), keypoints (B, 21, 3), finger Euler angles
+    (B, 15, 3)) against the initial keypoints kp0 (B, 21, 3) and the joint limits lo, hi (15, 3)."""
+    l_cd = chamfer(verts, contacts, mask, config.chamfer, config.margin)
+    l_lim = (torch.relu(lo - euler).pow(2) + torch.relu(euler - hi).pow(2)).sum((1, 2))
+    l_init = (keypoints - kp0).pow(2).sum(-1).mean(-1) / INIT_SIGMA ** 2
+    per_frame = config.w_chamfer * l_cd + config.w_limit * l_lim + config.w_init * l_init
+    if free is not None and config.w_free > 0:
+        per_frame = per_frame + config.w_free * free_space(verts, free.to(verts.dtype), free_mask, config.margin)
+    return per_frame
+
+
+def refinement_objective(layer: HandLayer, pose: torch.Tensor, trans: torch.Tensor, shape: torch.Tensor,
+                         pose0: torch.Tensor, trans0: torch.Tensor, contacts: torch.Tensor, mask: torch.Tensor,
+                         config: HandConfig, free: torch.Tensor | None = None,
+                         free_mask: torch.Tensor | None = None) -> np.ndarray:
+    """(B,) the objective `refine_hands` minimises, evaluated at given hands pose (B, 48), trans (B, 3) with
+    shape (B, 10), for the initial hands pose0, trans0 and contacts (B, K, 3) with mask (B, K): the optimisation
+    landscape's value at any hand (the refined one, the initial one, the truth)."""
+    dt = layer.v_template.dtype
+    lim = joint_limits(layer.model.side)
+    lo, hi = (torch.tensor(lim[1:, :, j], dtype=dt) for j in (0, 1))
+    _, euler = pose_to_euler(pose.double().numpy())
+    with torch.no_grad():
+        sh = shape.to(dt)
+        kp0 = layer(pose=pose0.to(dt), shape=sh, trans=trans0.to(dt), return_vertices=False).keypoints
+        out = layer(pose=pose.to(dt), shape=sh, trans=trans.to(dt))
+        per_frame = _objective(out.vertices, out.keypoints, torch.tensor(euler, dtype=dt), kp0, contacts.to(dt),
+                               mask, config, lo, hi, free, free_mask)
+    return per_frame.double().numpy()
+
+
 def refine_hands(layer: HandLayer, pose0: torch.Tensor, shape: torch.Tensor, trans0: torch.Tensor,
                  contacts: torch.Tensor, mask: torch.Tensor, config: HandConfig,
                  free: torch.Tensor | None = None, free_mask: torch.Tensor | None = None
@@ -121,12 +155,7 @@ def refine_hands(layer: HandLayer, pose0: torch.Tensor, shape: torch.Tensor, tra
     active = (~keep).to(dt)
     for _ in range(config.iters):
         out = layer(rotmats=_rotmats(rot6d_to_matrix(r6), eu), shape=sh, trans=t0 + unit * d_t)
-        l_cd = chamfer(out.vertices, pts, msk, config.chamfer, config.margin)
-        l_lim = (torch.relu(lo - eu).pow(2) + torch.relu(eu - hi).pow(2)).sum((1, 2))
-        l_init = (out.keypoints - kp0).pow(2).sum(-1).mean(-1) / INIT_SIGMA ** 2
-        per_frame = config.w_chamfer * l_cd + config.w_limit * l_lim + config.w_init * l_init
-        if free is not None and config.w_free > 0:
-            per_frame = per_frame + config.w_free * free_space(out.vertices, free.to(dt), free_mask, config.margin)
+        per_frame = _objective(out.vertices, out.keypoints, eu, kp0, pts, msk, config, lo, hi, free, free_mask)
         loss = (per_frame * active).sum()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -217,4 +246,4 @@ def closest_points(verts: torch.Tensor, points: torch.Tensor, is_object: torch.T
 
 
 __all__ = ["calibrate_noise", "chamfer", "closest_points", "hand_errors", "noisy_hands", "pose_hands",
-           "procrustes_align", "refine_hands"]
+           "procrustes_align", "refine_hands", "refinement_objective"]
