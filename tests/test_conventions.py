@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -171,3 +172,25 @@ def test_set_dotted_is_shared_by_recipes_and_model_configs(tmp_path):
             load(recipe if load is load_recipe else model, ["record.fps"])
         with pytest.raises(error, match="not valid YAML"):
             load(recipe if load is load_recipe else model, ["train.steps=[1"])
+    # PyYAML (YAML 1.1) reads 3e-4 as a string; a --set value of that shape is the float it spells
+    set_dotted(values, "e=3e-4")
+    set_dotted(values, "f=-1.5E+2")
+    set_dotted(values, "g=3e")
+    assert values["e"] == 3e-4 and values["f"] == -150.0 and values["g"] == "3e"
+
+
+def test_model_config_checks_number_and_flag_types():
+    """A model config value of the wrong type fails naming its key (not deep in check()); YAML's ints and
+    exponent strings become the float field's float; an optional field takes null."""
+    from contactart_data.model.config import ConfigError, load_config
+
+    model = Path(__file__).resolve().parents[1] / "recipes" / "model" / "contact.yaml"
+    cfg = load_config(model, ["hand.lr_trans=3e-4", "hand.lr=1", "contact.radius=null"])
+    assert cfg.hand.lr_trans == 3e-4 and isinstance(cfg.hand.lr, float) and cfg.contact.radius is None
+    for bad, message in (("hand.lr_trans=abc", "hand.lr_trans: expected a number, got 'abc'"),
+                         ("train.steps=1.5", "train.steps: expected an integer, got 1.5"),
+                         ("hand.iters=true", "hand.iters: expected an integer, got True"),
+                         ("contact.hand_feature=1", "contact.hand_feature: expected true or false, got 1"),
+                         ("hand.lr=null", "hand.lr: expected a number, got None")):
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            load_config(model, [bad])

@@ -19,7 +19,7 @@ import yaml
 
 from contactart_data.conventions.categories import CATEGORIES
 from contactart_data.conventions.labelsets import DEPTH_KINDS
-from contactart_data.conventions.overrides import set_dotted
+from contactart_data.conventions.overrides import set_dotted, yaml_float
 from contactart_data.errors import ContactArtError
 
 METHODS = ("contactart", "ancsh")
@@ -395,6 +395,25 @@ def _tuples(x: Any) -> Any:
     return tuple(_tuples(v) for v in x) if isinstance(x, list) else x
 
 
+def _scalar(default: Any, v: Any, key: str, optional: bool) -> Any:
+    """v checked against the type of a number or flag field's default (YAML's `lr: 1` is an int, `3e-4` a
+    string: both become the float), so a wrong type fails naming the key instead of deep in check()."""
+    if v is None and optional:
+        return v
+    if isinstance(default, bool):
+        if not isinstance(v, bool):
+            raise ConfigError(f"{key}: expected true or false, got {v!r}")
+    elif isinstance(default, int):
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ConfigError(f"{key}: expected an integer, got {v!r}")
+    elif isinstance(default, float):
+        v = yaml_float(v)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {v!r}")
+        v = float(v)
+    return v
+
+
 def _build(cls: type, values: dict[str, Any], where: str) -> Any:
     names = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - set(names))
@@ -409,9 +428,7 @@ def _build(cls: type, values: dict[str, Any], where: str) -> Any:
             out[k] = _build(_SECTIONS[k], v, f"{k}.")
             continue
         default = f.default if f.default is not dataclasses.MISSING else None
-        if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
-            v = float(v)
-        out[k] = _tuples(v)
+        out[k] = _tuples(_scalar(default, v, f"{where}{k}", "None" in str(f.type)))
     return cls(**out)
 
 
