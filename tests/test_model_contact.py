@@ -450,6 +450,13 @@ def test_hand_table_over_seeds(tmp_path, monkeypatch, capsys):
     assert "| laptop | Ours | 12.00 ± 2.83 |" in out and "| drawer | Ours | 20.00 |" in out
     assert "| MPJPE | 62.0 ± 2.8 | 57.0 ± 2.8 | 52.0 ± 2.8 | 50.0 | 53.0 ± 2.8 |" in out
     assert "| Mean | MPJPE | 71.0 | 66.0 | 61.0 | 60.0 | 62.0 |" in out    # (62 + 80) / 2, ...
+    # a missing or corrupt results file: one line naming it, exit 2
+    (tmp_path / "bad.json").write_text("{not json")
+    for path, message in ((tmp_path / "none.json", "no results file"), (tmp_path / "bad.json", "not valid JSON")):
+        monkeypatch.setattr(sys, "argv", ["hand_table.py", f"Ours={paths[0]},{path}"])
+        with pytest.raises(SystemExit) as exc:
+            tool.main()
+        assert exc.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_true_contacts_refuse_a_radius_beyond_the_exact_range():

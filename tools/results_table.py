@@ -21,13 +21,19 @@ from contactart_data.model.metrics import TABLE_METRICS  # noqa: E402
 
 
 def named_results(ap: argparse.ArgumentParser, items: list[str]) -> list[tuple[str, dict]]:
-    """(NAME, parsed results.json) of each NAME=RESULTS.json argument; a malformed one is the parser's error."""
+    """(NAME, parsed results.json) of each NAME=RESULTS.json argument; a malformed one, a missing or
+    unreadable file is the parser's error (one line, exit 2)."""
     out = []
     for item in items:
         name, _, path = item.partition("=")
         if not path:
             ap.error(f"{item!r}: use NAME=RESULTS.json")
-        out.append((name, json.loads(Path(path).read_text())))
+        if not Path(path).is_file():
+            ap.error(f"{name}: no results file {path} (`contactart eval ... --out DIR` writes DIR/results.json)")
+        try:
+            out.append((name, json.loads(Path(path).read_text())))
+        except json.JSONDecodeError as exc:
+            ap.error(f"{name}: {path} is not valid JSON ({exc.msg}, line {exc.lineno})")
     return out
 
 
