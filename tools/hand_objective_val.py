@@ -100,9 +100,8 @@ def main() -> None:
     for v in variants:
         h = dataclasses.replace(hc, **v).check()
         tic = time.perf_counter()
-        use_free = h.w_free > 0
-        pose, trans = refine_hands(layer, p0, sh, t0, c, m, h, free if use_free else None,
-                                   free_m if use_free else None)
+        fr = (free, free_m) if h.w_free > 0 else (None, None)
+        pose, trans = refine_hands(layer, p0, sh, t0, c, m, h, *fr)
         e = hand_errors(layer, pose, trans, *truth)
         a, b = e["MPJPE"], before["MPJPE"]
         name = ", ".join(f"{k}={x}" for k, x in v.items()) or "default"
@@ -110,7 +109,6 @@ def main() -> None:
               f"{(a < b).mean():.2f} | +{(a - b).max():.1f} | {time.perf_counter() - tic:.0f} |", flush=True)
         rises.append((name, a, pose, trans))
         if args.landscape:
-            fr = (free, free_m) if use_free else (None, None)
             j = {k: refinement_objective(layer, ph, th, sh, p0, t0, c, m, h, *fr)
                  for k, (ph, th) in {"init": (p0, t0), "refined": (pose, trans), "truth": truth[1:3]}.items()}
             rose, prefers = a > b, j["refined"] <= j["truth"]

@@ -89,6 +89,12 @@ def pose_hands(layer: HandLayer, pose: torch.Tensor, shape: torch.Tensor, trans:
     return out.vertices, out.keypoints
 
 
+def _finger_limits(layer: HandLayer) -> tuple[torch.Tensor, torch.Tensor]:
+    """The 15 finger joints' Euler-angle limits (lo, hi), each (15, 3), in the layer's dtype."""
+    lim = joint_limits(layer.model.side)
+    return tuple(torch.tensor(lim[1:, :, j], dtype=layer.v_template.dtype) for j in (0, 1))
+
+
 def _objective(verts: torch.Tensor, keypoints: torch.Tensor, euler: torch.Tensor, kp0: torch.Tensor,
                contacts: torch.Tensor, mask: torch.Tensor, config: HandConfig, lo: torch.Tensor, hi: torch.Tensor,
                free: torch.Tensor | None, free_mask: torch.Tensor | None) -> torch.Tensor:
@@ -111,8 +117,7 @@ def refinement_objective(layer: HandLayer, pose: torch.Tensor, trans: torch.Tens
     shape (B, 10), for the initial hands pose0, trans0 and contacts (B, K, 3) with mask (B, K): the optimisation
     landscape's value at any hand (the refined one, the initial one, the truth)."""
     dt = layer.v_template.dtype
-    lim = joint_limits(layer.model.side)
-    lo, hi = (torch.tensor(lim[1:, :, j], dtype=dt) for j in (0, 1))
+    lo, hi = _finger_limits(layer)
     _, euler = pose_to_euler(pose.double().numpy())
     with torch.no_grad():
         sh = shape.to(dt)
@@ -137,9 +142,7 @@ def refine_hands(layer: HandLayer, pose0: torch.Tensor, shape: torch.Tensor, tra
     if b == 0 or bool(keep.all()) or config.iters == 0:
         return pose0.clone(), trans0.clone()
     root_np, euler_np = pose_to_euler(pose0.double().numpy())
-    lim = joint_limits(layer.model.side)
-    lo = torch.tensor(lim[1:, :, 0], dtype=dt)
-    hi = torch.tensor(lim[1:, :, 1], dtype=dt)
+    lo, hi = _finger_limits(layer)
     r6 = torch.tensor(np.concatenate([root_np[..., 0], root_np[..., 1]], -1), dtype=dt, requires_grad=True)
     fingers = config.refine == "all"     # "global": the fingers stay as initialised
     eu = torch.tensor(euler_np, dtype=dt, requires_grad=fingers)
