@@ -179,3 +179,27 @@ def test_mean_rotation_baseline_of_tools():
     spread = torch.from_numpy(Rotation.random(50, random_state=1).as_matrix())
     m = tool.mean_rotation(spread)
     assert np.allclose(m @ m.T, np.eye(3), atol=1e-9) and np.linalg.det(m) == pytest.approx(1.0)
+
+
+def test_rotation_error_axes_and_camera_azimuth_of_tools():
+    """tools/rotation_errors.py (docs/results.md, where issue 14's rotation errors lie): a prediction turned by
+    a known angle about the part's own z has that R_err and the axis (0, 0, +-1) whatever the part's pose; a
+    camera straight in front of the part (+x) is at azimuth 0, one behind it at 180, one at its side at 90."""
+    import importlib.util
+    from pathlib import Path
+
+    from scipy.spatial.transform import Rotation
+
+    path = Path(__file__).parents[1] / "tools" / "rotation_errors.py"
+    spec = importlib.util.spec_from_file_location("rotation_errors", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    true = Rotation.random(6, random_state=3).as_matrix()
+    turn = Rotation.from_rotvec(np.array([[0, 0, np.radians(d)] for d in (0, 5, 30, 90, 150, -170)])).as_matrix()
+    ang, axis = tool.error_angles_axes(true @ turn, true)
+    assert np.allclose(ang, [0, 5, 30, 90, 150, 170], atol=1e-6)
+    assert np.allclose(np.abs(axis[1:]), [0, 0, 1], atol=1e-9) and np.allclose(axis[0], [1, 0, 0])
+    # A part whose front (+x) points at the camera: the camera lies along its +x, 1 m from its centre.
+    rot = true[:3]
+    center = np.stack([-rot[i] @ v for i, v in enumerate(([1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0]))])
+    assert np.allclose(tool.camera_azimuth(rot, center), [0, 180, 90], atol=1e-6)

@@ -1,0 +1,100 @@
+"""Where an estimator's rotation errors lie (issue 14's "say why"): per slot, the spread of R_err over the same
+(frame, slot) pairs as `contactart eval` (`evaluate.evaluated_pairs`), the axis of the error rotation in the
+part's own frame (NOCS axes: +x front, +z up, docs/conventions.md), and the first slot's R_err by the camera's
+azimuth around the object (0 = seen from the front).
+
+    .venv/bin/python tools/rotation_errors.py runs/RUN/laptop data/train5-laptop8 --at v1 [--split test]
+
+The error rotation of a pair is R_true^T R_pred (the prediction seen from the true part frame); its axis says
+which turn the network gets wrong: a mean |z| near 1 is a yaw about the part's up axis.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from contactart_data.conventions.slots import slot_names  # noqa: E402
+from contactart_data.errors import ContactArtError  # noqa: E402
+from contactart_data.model.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
+from contactart_data.model.data import load_samples  # noqa: E402
+from contactart_data.model.estimator import predict  # noqa: E402
+from contactart_data.model.evaluate import evaluated_pairs  # noqa: E402
+
+AZIMUTH_BINS = ((0, 45), (45, 90), (90, 135), (135, 180.001))
+
+
+def error_angles_axes(rot_pred: np.ndarray, rot_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(S, 3, 3) each -> the angle (S,) in degrees of R_true^T R_pred (the geodesic R_err) and its unit axis
+    (S, 3) in the true part frame ((1, 0, 0) where the angle is 0)."""
+    rel = np.einsum("sji,sjk->sik", rot_true, rot_pred)
+    rv = Rotation.from_matrix(rel).as_rotvec()
+    ang = np.linalg.norm(rv, axis=1)
+    axis = np.where(ang[:, None] > 1e-12, rv / np.maximum(ang, 1e-12)[:, None], [1.0, 0.0, 0.0])
+    return np.degrees(ang), axis
+
+
+def camera_azimuth(part_rot: np.ndarray, part_center: np.ndarray) -> np.ndarray:
+    """(S,) degrees in [0, 180]: the angle about the part's +z between its +x (front) and the direction to the
+    camera (the camera frame's origin), from the part's rotation (S, 3, 3) and centre (S, 3) in the camera frame."""
+    cam = np.einsum("sji,sj->si", part_rot, -part_center)       # the camera in the part frame, from its centre
+    return np.abs(np.degrees(np.arctan2(cam[:, 1], cam[:, 0])))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("checkpoint", help="a checkpoint or run/category folder of `contactart train`")
+    ap.add_argument("dataset")
+    ap.add_argument("--at", default=None)
+    ap.add_argument("--split", default="test")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    try:
+        net, box, cfg, meta = load_checkpoint(args.checkpoint)
+        cat = meta["category"]
+        samples = load_samples(args.dataset, cat, args.split, version=args.at)
+    except (CheckpointError, ContactArtError, FileNotFoundError) as exc:
+        ap.exit(2, f"error: {exc}\n")
+    gen = torch.Generator().manual_seed(0)
+    pred, true, center, slot = [], [], [], []
+    for start in range(0, len(samples), 64):
+        b = samples.batch(range(start, min(len(samples), start + 64)))
+        res = predict(net, b["points"], box, cfg, generator=gen)
+        m = evaluated_pairs(b)
+        pred.append(res["rot"][m].double().numpy())
+        true.append(b["part_rot"][m].double().numpy())
+        center.append(b["part_center"][m].double().numpy())
+        slot.append(torch.nonzero(m)[:, 1].numpy())
+    pred, true, center, slot = (np.concatenate(x) for x in (pred, true, center, slot))
+    ang, axis = error_angles_axes(pred, true)
+    print(f"{cat}, {args.split} split of {args.dataset}: {len(ang)} pairs\n")
+    print("| slot | pairs | median R_err | mean | < 10° | < 20° | > 90° | > 150° | error axis, errors > 60°: "
+          "mean abs x / y / z |\n|---|---|---|---|---|---|---|---|---|")
+    for k, name in enumerate(slot_names(cat)):
+        a, x = ang[slot == k], axis[slot == k]
+        if not len(a):
+            continue
+        big = a > 60
+        axes = " / ".join(f"{v:.2f}" for v in np.abs(x[big]).mean(0)) if big.any() else "-"
+        print(f"| {name} | {len(a)} | {np.median(a):.1f} | {a.mean():.1f} | {np.mean(a < 10):.2f} | "
+              f"{np.mean(a < 20):.2f} | {np.mean(a > 90):.2f} | {np.mean(a > 150):.2f} | {axes} |")
+    first = slot == 0
+    az = camera_azimuth(true[first], center[first])
+    print(f"\n{slot_names(cat)[0]} by the camera's azimuth around it (0 = from the front):\n\n"
+          "| azimuth | pairs | median R_err | mean |\n|---|---|---|---|")
+    for lo, hi in AZIMUTH_BINS:
+        k = (az >= lo) & (az < hi)
+        if k.any():
+            print(f"| {lo:.0f}-{min(hi, 180):.0f}° | {int(k.sum())} | {np.median(ang[first][k]):.1f} | "
+                  f"{ang[first][k].mean():.1f} |")
+
+
+if __name__ == "__main__":
+    main()
