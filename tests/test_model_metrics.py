@@ -160,18 +160,23 @@ def test_umeyama_recovers_scale_and_translation_to_under_a_mm():
     assert int(inl.sum()) == len(nocs) - len(nocs[::5])
 
 
-def test_mean_rotation_baseline_of_tools():
-    """tools/mean_rotation.py (docs/results.md, issue 14's no-network rotation baseline): the chordal mean of
-    rotations spread symmetrically about R0 is R0, and always a proper rotation."""
+def _tool(name: str):
+    """tools/NAME.py as a module (tools/ is not a package)."""
     import importlib.util
     from pathlib import Path
 
-    from scipy.spatial.transform import Rotation
-
-    path = Path(__file__).parents[1] / "tools" / "mean_rotation.py"
-    spec = importlib.util.spec_from_file_location("mean_rotation", path)
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "tools" / f"{name}.py")
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
+    return tool
+
+
+def test_mean_rotation_baseline_of_tools():
+    """tools/mean_rotation.py (docs/results.md, issue 14's no-network rotation baseline): the chordal mean of
+    rotations spread symmetrically about R0 is R0, and always a proper rotation."""
+    from scipy.spatial.transform import Rotation
+
+    tool = _tool("mean_rotation")
     r0 = Rotation.from_euler("xyz", [30, -50, 110], degrees=True).as_matrix()
     turns = Rotation.from_rotvec(np.array([[0, 0, 0.7], [0, 0, -0.7], [0.4, 0, 0], [-0.4, 0, 0]])).as_matrix()
     got = tool.mean_rotation(torch.from_numpy(r0 @ turns))
@@ -185,15 +190,9 @@ def test_rotation_error_axes_and_camera_azimuth_of_tools():
     """tools/rotation_errors.py (docs/results.md, where issue 14's rotation errors lie): a prediction turned by
     a known angle about the part's own z has that R_err and the axis (0, 0, +-1) whatever the part's pose; a
     camera straight in front of the part (+x) is at azimuth 0, one behind it at 180, one at its side at 90."""
-    import importlib.util
-    from pathlib import Path
-
     from scipy.spatial.transform import Rotation
 
-    path = Path(__file__).parents[1] / "tools" / "rotation_errors.py"
-    spec = importlib.util.spec_from_file_location("rotation_errors", path)
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = _tool("rotation_errors")
     true = Rotation.random(6, random_state=3).as_matrix()
     turn = Rotation.from_rotvec(np.array([[0, 0, np.radians(d)] for d in (0, 5, 30, 90, 150, -170)])).as_matrix()
     ang, axis = tool.error_angles_axes(true @ turn, true)

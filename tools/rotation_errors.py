@@ -27,18 +27,18 @@ from contactart_data.model.checkpoint import CheckpointError, load_checkpoint  #
 from contactart_data.model.data import load_samples  # noqa: E402
 from contactart_data.model.estimator import predict  # noqa: E402
 from contactart_data.model.evaluate import evaluated_pairs  # noqa: E402
+from contactart_data.model.metrics import rotation_error_deg  # noqa: E402
 
 AZIMUTH_BINS = ((0, 45), (45, 90), (90, 135), (135, 180.001))
 
 
 def error_angles_axes(rot_pred: np.ndarray, rot_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(S, 3, 3) each -> the angle (S,) in degrees of R_true^T R_pred (the geodesic R_err) and its unit axis
-    (S, 3) in the true part frame ((1, 0, 0) where the angle is 0)."""
-    rel = np.einsum("sji,sjk->sik", rot_true, rot_pred)
-    rv = Rotation.from_matrix(rel).as_rotvec()
-    ang = np.linalg.norm(rv, axis=1)
-    axis = np.where(ang[:, None] > 1e-12, rv / np.maximum(ang, 1e-12)[:, None], [1.0, 0.0, 0.0])
-    return np.degrees(ang), axis
+    """(S, 3, 3) each -> the angle (S,) in degrees (`metrics.rotation_error_deg`, the eval's R_err) and the unit
+    axis (S, 3) of R_true^T R_pred in the true part frame ((1, 0, 0) where the angle is 0)."""
+    rv = Rotation.from_matrix(np.einsum("sji,sjk->sik", rot_true, rot_pred)).as_rotvec()
+    norm = np.linalg.norm(rv, axis=1)
+    axis = np.where(norm[:, None] > 1e-12, rv / np.maximum(norm, 1e-12)[:, None], [1.0, 0.0, 0.0])
+    return rotation_error_deg(rot_pred, rot_true), axis
 
 
 def camera_azimuth(part_rot: np.ndarray, part_center: np.ndarray) -> np.ndarray:
