@@ -160,6 +160,29 @@ def test_umeyama_recovers_scale_and_translation_to_under_a_mm():
     assert int(inl.sum()) == len(nocs) - len(nocs[::5])
 
 
+def test_gated_nocs_rotation_takes_the_fit_within_the_gate_and_the_head_beyond():
+    """pose.rotation=nocs_gated (issue 14): a part's Umeyama rotation from its NOCS replaces the head's where the two
+    are within the gate, per part; beyond it, or with under 8 points' weight, the head's stays."""
+    from contactart_data.model.estimator import gated_nocs_rotation
+
+    nocs, rot, s, t, pts = _part(7)
+    n = len(nocs)
+    off = lambda deg: rot @ torch.from_numpy(Rotation.from_rotvec([0, 0, np.radians(deg)]).as_matrix())  # noqa: E731
+    heads = torch.stack([off(30.0), off(60.0), off(30.0)])[None]                 # (1, 3, 3, 3)
+    w = torch.ones(1, 3, n, dtype=torch.float64)
+    w[0, 2, 7:] = 0.0                                                            # 7 points' weight: too few
+    out = gated_nocs_rotation(pts[None], nocs[None, None].expand(1, 3, n, 3), w, heads, 45.0)
+    assert rotation_error_deg(out[0, 0].numpy(), rot.numpy()) < 1e-6            # 30 deg off: the fit, exact
+    assert torch.equal(out[0, 1], heads[0, 1]) and torch.equal(out[0, 2], heads[0, 2])
+    assert rotation_error_deg(out[0, 1].numpy(), rot.numpy()) == pytest.approx(60.0, abs=1e-6)
+    # 20% gross outliers (flying pixels): the plain fit turns, 2 trimmed refits (pose.rotation_iters) do not
+    bad = pts.clone()
+    bad[::5] += torch.tensor([0.0, 0.0, 0.3], dtype=torch.float64)
+    args = (bad[None], nocs[None, None], torch.ones(1, 1, n, dtype=torch.float64), heads[:, :1], 45.0)
+    assert rotation_error_deg(gated_nocs_rotation(*args)[0, 0].numpy(), rot.numpy()) > 1.0
+    assert rotation_error_deg(gated_nocs_rotation(*args, iters=2)[0, 0].numpy(), rot.numpy()) < 0.01
+
+
 def _tool(name: str):
     """tools/NAME.py as a module (tools/ is not a package)."""
     import importlib.util

@@ -307,6 +307,8 @@ def test_oracle_is_exact_on_clean_depth(store):
     assert out["overrides"] == ["pose.recovery=ransac"] and out["categories"]["laptop"]["pairs"] > 20
     r = CliRunner().invoke(main, ["eval", "oracle", str(store), "--set", "data.points=3"])
     assert r.exit_code == 2 and "evaluation overrides only pose.*, tta.*, hand.*" in r.output
+    r = CliRunner().invoke(main, ["eval", "oracle", str(store), "--set", "pose.rotation=flipped"])
+    assert r.exit_code == 2 and "pose.rotation must be one of head, nocs_gated" in r.output, r.output
 
 
 def test_training_with_a_contact_head_and_eval_with_hands(store, tmp_path):

@@ -25,6 +25,7 @@ from contactart_data.errors import ContactArtError
 METHODS = ("contactart", "ancsh")
 BOX_SOURCES = ("category_mean", "predicted_nocs")
 RECOVERIES = ("plain", "trimmed", "ransac")
+ROTATIONS = ("head", "nocs_gated")
 
 
 class ConfigError(ContactArtError):
@@ -135,6 +136,11 @@ class PoseConfig:
     robust_iters: int = 2
     recovery_hypotheses: int = 32
     recovery_threshold: float = 0.01
+    # R at evaluation: head = the 6D head's (the paper); nocs_gated = the weighted Umeyama rotation of the part's
+    # predicted NOCS onto its points where it lies within rotation_gate degrees of the head's, else the head's.
+    rotation: str = "head"
+    rotation_gate: float = 15.0
+    rotation_iters: int = 0          # trimmed refits of that fit (residual > 3x the weighted median dropped)
     ransac_hypotheses: int = 128     # the ANCSH baseline's RANSAC-Umeyama
     ransac_threshold: float = 0.02   # m
 
@@ -143,6 +149,12 @@ class PoseConfig:
             raise ConfigError(f"pose.box must be one of {', '.join(BOX_SOURCES)}, got {self.box!r}")
         if self.recovery not in RECOVERIES:
             raise ConfigError(f"pose.recovery must be one of {', '.join(RECOVERIES)}, got {self.recovery!r}")
+        if self.rotation not in ROTATIONS:
+            raise ConfigError(f"pose.rotation must be one of {', '.join(ROTATIONS)}, got {self.rotation!r}")
+        if self.rotation_iters < 0:
+            raise ConfigError(f"pose.rotation_iters must be >= 0, got {self.rotation_iters!r}")
+        if not 0 < self.rotation_gate <= 180:
+            raise ConfigError(f"pose.rotation_gate must be in (0, 180] degrees, got {self.rotation_gate!r}")
         if self.recovery_hypotheses < 1 or not self.recovery_threshold > 0:
             raise ConfigError("pose.recovery_hypotheses >= 1 and pose.recovery_threshold > 0")
         if self.robust_iters < 0 or self.ransac_hypotheses < 1 or not self.ransac_threshold > 0:

@@ -201,6 +201,9 @@ def evaluate(checkpoint: str | os.PathLike, dataset: str | os.PathLike, split: s
         if not a.startswith(("pose.", "tta.", "hand.") + SAMPLING_KEYS):
             raise ContactArtError(f"--set {a!r}: evaluation overrides only pose.*, tta.*, hand.* and the contact "
                                   f"sampling settings ({', '.join(k.rstrip('=') for k in SAMPLING_KEYS)})")
+    # A bad pose/tta/hand value is refused before any data is read; the contact sampling keys are checked against
+    # each checkpoint's own diffusion steps below.
+    _with(ModelConfig(), [a for a in overrides if a.startswith(("pose.", "tta.", "hand."))])
     per_cat: dict[str, Any] = {}
     per_cat_tta: dict[str, Any] = {}
     sources: dict[str, Any] = {}

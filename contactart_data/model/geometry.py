@@ -65,13 +65,13 @@ def robust_scale_translation(points: torch.Tensor, nocs: torch.Tensor, weights: 
     for _ in range(iters):
         pred = s[..., None, None] * torch.einsum("bpij,bpnj->bpni", rot, nocs) + t.unsqueeze(2)
         res = (pred - points.unsqueeze(1)).norm(dim=-1)                         # (B, P, N)
-        med = _weighted_median(res.detach(), weights.detach())
+        med = weighted_median(res.detach(), weights.detach())
         w = weights * (res.detach() <= cut * med.unsqueeze(-1) + 1e-4).to(weights.dtype)
         s, t = scale_translation(points, nocs, w, rot)
     return s, t
 
 
-def _weighted_median(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+def weighted_median(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Median of x (..., N) under weights w (..., N) -> (...)."""
     xs, order = x.sort(dim=-1)
     ws = w.gather(-1, order)
