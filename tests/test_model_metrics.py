@@ -225,3 +225,24 @@ def test_rotation_error_axes_and_camera_azimuth_of_tools():
     rot = true[:3]
     center = np.stack([-rot[i] @ v for i, v in enumerate(([1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0]))])
     assert np.allclose(tool.camera_azimuth(rot, center), [0, 180, 90], atol=1e-6)
+
+
+def test_results_table_of_tools_merges_one_file_per_category(tmp_path, capsys, monkeypatch):
+    """tools/results_table.py NAME=A,B (docs/results.md, issue 14's per-category evaluations): one column holding
+    both files' categories, its Average their unweighted mean; a category in two files is a one-line error."""
+    import json
+
+    tool = _tool("results_table")
+    row = lambda v: {"5deg5cm": v, "10deg10cm": v, "mIoU": v, "R_err": v, "T_err": v, "pairs": 10}  # noqa: E731
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps({"categories": {"laptop": row(10.0)}, "Average": row(10.0)}))
+    b.write_text(json.dumps({"categories": {"drawer": row(2.0)}, "Average": row(2.0)}))
+    monkeypatch.setattr("sys.argv", ["results_table.py", f"Ours={a},{b}", f"One={a}"])
+    tool.main()
+    lines = capsys.readouterr().out.splitlines()
+    assert "| Average | 5°5cm ↑ | 6.00 | 10.00 |" in lines
+    assert "| drawer | 5°5cm ↑ | 2.00 | - |" in lines
+    monkeypatch.setattr("sys.argv", ["results_table.py", f"Ours={a},{a}"])
+    with pytest.raises(SystemExit) as exc:
+        tool.main()
+    assert exc.value.code == 2 and "category laptop is in more than one of its files" in capsys.readouterr().err

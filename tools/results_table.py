@@ -1,9 +1,10 @@
 """Side-by-side results in the paper's Table 2 layout, from `contactart eval` results.json files.
 
-    python tools/results_table.py NAME=RESULTS.json [NAME=RESULTS.json ...] [--paper]
+    python tools/results_table.py NAME=RESULTS.json[,RESULTS.json ...] [NAME=... ...] [--paper]
 
-One column per results file (named NAME), a row per (category, metric) and the unweighted Average over the
-categories each file holds; `--paper` adds the paper's HOI4D columns (real data, its own test set: for
+One column per NAME, a row per (category, metric) and the unweighted Average over the categories the column
+holds; a column of several files (comma-separated: one `contactart eval` per category) holds the union of their
+categories, each from one file only; `--paper` adds the paper's HOI4D columns (real data, its own test set: for
 reference only, not comparable number for number) and their Average over the paper's 4 categories.
 """
 
@@ -17,7 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from contactart_data.model.evaluate import PAPER_HOI4D  # noqa: E402
-from contactart_data.model.metrics import TABLE_METRICS  # noqa: E402
+from contactart_data.model.metrics import TABLE_METRICS, average_row  # noqa: E402
 
 
 def named_results(ap: argparse.ArgumentParser, items: list[str]) -> list[tuple[str, dict]]:
@@ -28,12 +29,20 @@ def named_results(ap: argparse.ArgumentParser, items: list[str]) -> list[tuple[s
         name, _, path = item.partition("=")
         if not path:
             ap.error(f"{item!r}: use NAME=RESULTS.json")
-        if not Path(path).is_file():
-            ap.error(f"{name}: no results file {path} (`contactart eval ... --out DIR` writes DIR/results.json)")
-        try:
-            out.append((name, json.loads(Path(path).read_text())))
-        except json.JSONDecodeError as exc:
-            ap.error(f"{name}: {path} is not valid JSON ({exc.msg}, line {exc.lineno})")
+        merged: dict = {"categories": {}}
+        for one in path.split(","):
+            if not Path(one).is_file():
+                ap.error(f"{name}: no results file {one} (`contactart eval ... --out DIR` writes DIR/results.json)")
+            try:
+                r = json.loads(Path(one).read_text())
+            except json.JSONDecodeError as exc:
+                ap.error(f"{name}: {one} is not valid JSON ({exc.msg}, line {exc.lineno})")
+            for cat, row in r["categories"].items():
+                if cat in merged["categories"]:
+                    ap.error(f"{name}: category {cat} is in more than one of its files ({one})")
+                merged["categories"][cat] = row
+        merged["Average"] = average_row(merged["categories"])
+        out.append((name, merged))
     return out
 
 
