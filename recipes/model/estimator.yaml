@@ -44,10 +44,10 @@ pose:
                               # (model-spec §1.4 option c; predicted_nocs = option a, compared in docs/results.md)
   robust_iters: 2             # ours: 2 trimmed refits of s, T at eval (residual > 3x median dropped)
   rotation: nocs_gated        # ours, at eval: R from the weighted Umeyama fit of the predicted part NOCS onto the
-  rotation_gate: 90           # points where within 90 deg of the 6D head's R, else the head's (paper: the head's
-  rotation_iters: 2           # R; `--set pose.rotation=head`), with 2 trimmed refits of that fit. Chosen on laptop
-                              # val (docs/results.md, issue 14; 8-view model, seed 1): 5deg5cm 3.70 -> 12.09,
-                              # R_err 29.10 -> 26.03; gates 10-180 and 0-2 refits compared on two models
+  rotation_gate: 30           # points where within 30 deg of the 6D head's R, else the head's (paper: the head's
+  rotation_iters: 2           # R; `--set pose.rotation=head`), with 2 trimmed refits of that fit. Chosen on val by
+                              # the lowest mean R_err over laptop and drawer (docs/results.md, issue 14; 8 views,
+                              # 4500 steps): 48.0 deg against 49.0 with the head's R; laptop 5deg5cm 3.70 -> 11.60
 tta:                          # test-time adaptation by L_adv (paper Sec 4.4; `contactart eval --tta`): all ours,
                               # chosen on val (docs/results.md, issue 15): laptop and safe seed 0 both had their
                               # lowest val R_err w/ TTA with these, of lr 1e-4/1e-3/3e-3 per frame, 10 steps,
