@@ -29,14 +29,19 @@ def named_results(ap: argparse.ArgumentParser, items: list[str]) -> list[tuple[s
         name, _, path = item.partition("=")
         if not path:
             ap.error(f"{item!r}: use NAME=RESULTS.json")
-        merged: dict = {"categories": {}}
+        files = []
         for one in path.split(","):
             if not Path(one).is_file():
                 ap.error(f"{name}: no results file {one} (`contactart eval ... --out DIR` writes DIR/results.json)")
             try:
-                r = json.loads(Path(one).read_text())
+                files.append(json.loads(Path(one).read_text()))
             except json.JSONDecodeError as exc:
                 ap.error(f"{name}: {one} is not valid JSON ({exc.msg}, line {exc.lineno})")
+        if len(files) == 1:           # one file is taken whole (tools/hand_table.py reads its other keys)
+            out.append((name, files[0]))
+            continue
+        merged: dict = {"categories": {}}
+        for one, r in zip(path.split(","), files, strict=True):
             for cat, row in r["categories"].items():
                 if cat in merged["categories"]:
                     ap.error(f"{name}: category {cat} is in more than one of its files ({one})")
