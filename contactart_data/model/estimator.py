@@ -22,14 +22,13 @@ from contactart_data.model.config import ContactConfig, LossConfig, ModelConfig,
 from contactart_data.model.contact import ContactHead
 from contactart_data.model.geometry import (
     box_from_extents,
+    gated_nocs_rotation,
     posed_boxes,
     ransac_scale_translation,
     ransac_umeyama,
     robust_scale_translation,
     rot6d_to_matrix,
     scale_translation,
-    umeyama,
-    weighted_median,
 )
 from contactart_data.model.pointnet2 import PointNet2
 
@@ -199,26 +198,6 @@ def predict(net: PartPoseNet, points: torch.Tensor, mean_box: torch.Tensor, conf
                             generator)
     res["seg"] = out["seg_logits"].argmax(-1)
     return res
-
-
-def gated_nocs_rotation(points: torch.Tensor, nocs: torch.Tensor, weights: torch.Tensor, rot: torch.Tensor,
-                        gate_deg: float, iters: int = 0, cut: float = 3.0) -> torch.Tensor:
-    """points (B, N, 3), nocs (B, P, N, 3), weights (B, P, N), rot (B, P, 3, 3) -> (B, P, 3, 3): the weighted
-    Umeyama rotation of each part's predicted NOCS onto the points where it is within `gate_deg` of `rot`,
-    else `rot` (the head's rotation as a gate against the NOCS fit's flips). `iters` refits drop the points
-    whose residual exceeds `cut` times the part's weighted median, as `robust_scale_translation` does."""
-    src = nocs.double()
-    dst = points.double().unsqueeze(1).expand(-1, nocs.shape[1], -1, -1)
-    w0 = weights.double()
-    r_fit, s_fit, t_fit = umeyama(src, dst, w0)
-    for _ in range(iters):
-        pred = s_fit[..., None, None] * torch.einsum("bpij,bpnj->bpni", r_fit, src) + t_fit.unsqueeze(2)
-        res = (pred - dst).norm(dim=-1)
-        med = weighted_median(res, w0)
-        r_fit, s_fit, t_fit = umeyama(src, dst, w0 * (res <= cut * med.unsqueeze(-1) + 1e-4).double())
-    cos = ((torch.einsum("bpij,bpij->bp", r_fit, rot.double()) - 1) / 2).clamp(-1, 1)
-    keep = (torch.rad2deg(torch.arccos(cos)) <= gate_deg) & (weights.sum(-1) >= 8.0)
-    return torch.where(keep[..., None, None], r_fit.to(rot), rot)
 
 
 def _ransac_poses(points: torch.Tensor, nocs: torch.Tensor, label: torch.Tensor, canon: torch.Tensor,

@@ -50,6 +50,8 @@ PAPER_HOI4D = {
 
 # `--set` keys of the contact head that change only how it samples, not its weights.
 SAMPLING_KEYS = tuple(f"contact.{k}=" for k in CONTACT_SAMPLING)
+# Config sections that `contactart eval --set` may change: how poses are recovered, the adaptation, the hands.
+EVAL_SECTIONS = ("pose.", "tta.", "hand.")
 
 
 def slot_point_counts(batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -198,12 +200,12 @@ def evaluate(checkpoint: str | os.PathLike, dataset: str | os.PathLike, split: s
     always gets its contact map's precision, recall, F1 and IoU under `contact`."""
     started = time.time()
     for a in overrides:
-        if not a.startswith(("pose.", "tta.", "hand.") + SAMPLING_KEYS):
+        if not a.startswith(EVAL_SECTIONS + SAMPLING_KEYS):
             raise ContactArtError(f"--set {a!r}: evaluation overrides only pose.*, tta.*, hand.* and the contact "
                                   f"sampling settings ({', '.join(k.rstrip('=') for k in SAMPLING_KEYS)})")
     # A bad pose/tta/hand value is refused before any data is read; the contact sampling keys are checked against
     # each checkpoint's own diffusion steps below.
-    _with(ModelConfig(), [a for a in overrides if a.startswith(("pose.", "tta.", "hand."))])
+    _with(ModelConfig(), [a for a in overrides if a.startswith(EVAL_SECTIONS)])
     per_cat: dict[str, Any] = {}
     per_cat_tta: dict[str, Any] = {}
     sources: dict[str, Any] = {}

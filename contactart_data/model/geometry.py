@@ -1,4 +1,5 @@
-"""Pose recovery in torch: 6D rotations, the closed-form Umeyama fit, RANSAC-Umeyama and posed boxes.
+"""Pose recovery in torch: 6D rotations, the closed-form Umeyama fit, RANSAC-Umeyama, the NOCS-gated rotation and
+posed boxes.
 
 Conventions (docs/conventions.md): a part pose maps part NOCS n to camera points p = s R n + T; box corner i
 is `centre + extents / 2 * BOX_CORNER_SIGNS[i]`. Shapes are in the docstrings: B batch, N points, P slots,
@@ -10,6 +11,7 @@ from __future__ import annotations
 import torch
 
 from contactart_data.conventions.nocs import BOX_CORNER_SIGNS
+from contactart_data.model.metrics import rotation_error_deg
 
 _EPS = 1e-8
 
@@ -61,17 +63,40 @@ def robust_scale_translation(points: torch.Tensor, nocs: torch.Tensor, weights: 
     if nocs.dim() == 3:
         nocs = nocs.unsqueeze(1).expand(-1, weights.shape[1], -1, -1)
     s, t = scale_translation(points, nocs, weights, rot)
-    w = weights
     for _ in range(iters):
         pred = s[..., None, None] * torch.einsum("bpij,bpnj->bpni", rot, nocs) + t.unsqueeze(2)
         res = (pred - points.unsqueeze(1)).norm(dim=-1)                         # (B, P, N)
-        med = weighted_median(res.detach(), weights.detach())
-        w = weights * (res.detach() <= cut * med.unsqueeze(-1) + 1e-4).to(weights.dtype)
-        s, t = scale_translation(points, nocs, w, rot)
+        s, t = scale_translation(points, nocs, _trimmed(weights, res, cut), rot)
     return s, t
 
 
-def weighted_median(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+def gated_nocs_rotation(points: torch.Tensor, nocs: torch.Tensor, weights: torch.Tensor, rot: torch.Tensor,
+                        gate_deg: float, iters: int = 0, cut: float = 3.0) -> torch.Tensor:
+    """points (B, N, 3), nocs (B, P, N, 3), weights (B, P, N), rot (B, P, 3, 3) -> (B, P, 3, 3): the weighted
+    Umeyama rotation of each part's predicted NOCS onto the points where it is within `gate_deg` of `rot` (and
+    the part has >= 8 points' weight), else `rot` (the head's rotation as a gate against the NOCS fit's flips).
+    `iters` refits drop the points whose residual exceeds `cut` times the part's weighted median, as
+    `robust_scale_translation` does. On the CPU (the gate's angle is `metrics.rotation_error_deg`)."""
+    src = nocs.double()
+    dst = points.double().unsqueeze(1).expand(-1, nocs.shape[1], -1, -1)
+    w0 = weights.double()
+    r_fit, s_fit, t_fit = umeyama(src, dst, w0)
+    for _ in range(iters):
+        pred = s_fit[..., None, None] * torch.einsum("bpij,bpnj->bpni", r_fit, src) + t_fit.unsqueeze(2)
+        r_fit, s_fit, t_fit = umeyama(src, dst, _trimmed(w0, (pred - dst).norm(dim=-1), cut))
+    angle = torch.from_numpy(rotation_error_deg(r_fit.detach().numpy(), rot.detach().double().numpy()))
+    keep = (angle <= gate_deg) & (weights.sum(-1) >= 8.0)
+    return torch.where(keep[..., None, None], r_fit.to(rot), rot)
+
+
+def _trimmed(weights: torch.Tensor, res: torch.Tensor, cut: float) -> torch.Tensor:
+    """weights (..., N) without the points whose residual res (..., N) exceeds `cut` times the weighted median
+    (with 0.1 mm of slack); the residuals carry no gradient."""
+    med = _weighted_median(res.detach(), weights.detach())
+    return weights * (res.detach() <= cut * med.unsqueeze(-1) + 1e-4).to(weights.dtype)
+
+
+def _weighted_median(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Median of x (..., N) under weights w (..., N) -> (...)."""
     xs, order = x.sort(dim=-1)
     ws = w.gather(-1, order)
