@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from contactart_data.conventions.nocs import box_corners
 from contactart_data.model.geometry import (
+    gated_nocs_rotation,
     matrix_to_rot6d,
     ransac_umeyama,
     robust_scale_translation,
@@ -163,8 +164,6 @@ def test_umeyama_recovers_scale_and_translation_to_under_a_mm():
 def test_gated_nocs_rotation_takes_the_fit_within_the_gate_and_the_head_beyond():
     """pose.rotation=nocs_gated (issue 14): a part's Umeyama rotation from its NOCS replaces the head's where the two
     are within the gate, per part; beyond it, or with under 8 points' weight, the head's stays."""
-    from contactart_data.model.estimator import gated_nocs_rotation
-
     nocs, rot, s, t, pts = _part(7)
     n = len(nocs)
     off = lambda deg: rot @ torch.from_numpy(Rotation.from_rotvec([0, 0, np.radians(deg)]).as_matrix())  # noqa: E731
