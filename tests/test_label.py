@@ -195,3 +195,55 @@ def test_planted_physics_label_mismatch_is_caught(tmp_path):
     assert "physics_label_mismatch" not in qa_good["reasons"] and qa_good["physics_agreement"] >= 0.95
     assert "physics_label_mismatch" in qa_bad["reasons"] and qa_bad["physics_agreement"] < 0.9
     assert not qa_bad["passed"]
+
+
+def test_record_gate_agreement_is_the_label_stage_definition(tmp_path):
+    """record's physics/label agreement gate (`episode_agreement`: only samples near a PhysX contact, exact
+    distances only up to the threshold, samples and trees cached per instance) gives exactly what labelling every
+    surface sample gives (`contact_distances` + `physics_agreement`), at thresholds below and above EXACT_WITHIN,
+    on a cold and a warm cache; a rewritten URDF is not served from the cache."""
+    from contactart_data.assets import generate_instance, load_asset_meta
+    from contactart_data.contact import samples as cs
+    from contactart_data.conventions.seeds import stable_seed
+    from contactart_data.record.episode import record_episode
+    from contactart_data.record.scene import RecordScene
+
+    model = load_hand_model()
+    folder = generate_instance("laptop", 0, tmp_path / "a")
+    meta = load_asset_meta(folder)
+    a = record_episode(folder, meta, model, 1000).arrays
+    assert len(a["sim/contact_position"]) > 0
+    names = RecordScene(folder, meta, model, a["sim/hand_shape"], 240.0).link_names
+    seed = stable_seed("surface_samples", meta["id"])
+    points, _, links = cs.surface_samples(folder, meta, names, cs.auto_sample_count(folder, meta, names), seed)
+    world = cs.posed_samples(a["sim/link_pose"], points, links)
+    verts = cs.hand_vertices(model, a["sim/hand_pose"], a["sim/hand_shape"], a["sim/hand_trans"])
+    dist = cs.contact_distances(world, verts, np.asarray(model.f))
+    args = (folder, meta, names, a["sim/link_pose"], a["sim/contact_position"], a["sim/contact_offsets"], model,
+            a["sim/hand_pose"], a["sim/hand_shape"], a["sim/hand_trans"])
+    seen = []
+    for threshold in (0.002, 0.005, 0.008):  # within EXACT_WITHIN, where the full labelling is exact
+        full = cs.physics_agreement(a["sim/contact_position"], a["sim/contact_offsets"], world,
+                                    dist < threshold)["physics_matched"]
+        cs._AGREEMENT_CACHE.clear()
+        cold = cs.episode_agreement(*args, threshold, seed=seed)
+        warm = cs.episode_agreement(*args, threshold, seed=seed)
+        assert cold == warm == full, (threshold, cold, warm, full)
+        seen.append(full)
+    print("agreement at 2, 5, 8 mm:", seen)
+    assert seen[0] < seen[-1] <= 1.0  # the thresholds do move it: the check is not on a constant
+    # Beyond EXACT_WITHIN both keep EXACT_WITHIN's lower bounds (the label stage's own behaviour).
+    full = cs.physics_agreement(a["sim/contact_position"], a["sim/contact_offsets"], world, dist < 0.02)
+    assert cs.episode_agreement(*args, 0.02, seed=seed) == full["physics_matched"]
+    # A different instance written over the same folder is read again, not served from the cache.
+    other = generate_instance("laptop", 1, tmp_path / "b")
+    for f in other.rglob("*"):
+        if f.is_file():
+            target = folder / f.relative_to(other)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(f.read_bytes())
+    after = cs.episode_agreement(*args, 0.005, seed=seed)
+    newest = list(cs._AGREEMENT_CACHE.values())[-1][0]
+    assert newest.shape != points.shape or not np.array_equal(newest, points)
+    cs._AGREEMENT_CACHE.clear()
+    assert after == cs.episode_agreement(*args, 0.005, seed=seed)

@@ -48,7 +48,11 @@ def link_meshes(asset_dir: str | Path, meta: dict, link_names: list[str]) -> lis
 
 def auto_sample_count(asset_dir: str | Path, meta: dict, link_names: list[str]) -> int:
     """Samples for about AUTO_SPACING between neighbours over the instance's whole surface."""
-    area = sum(float(m.area) for _, m in link_meshes(asset_dir, meta, link_names))
+    return _auto_count(link_meshes(asset_dir, meta, link_names))
+
+
+def _auto_count(meshes: list[tuple[int, object]]) -> int:
+    area = sum(float(m.area) for _, m in meshes)
     return int(np.clip(np.ceil(area / AUTO_SPACING**2), AUTO_MIN, AUTO_MAX))
 
 
@@ -57,7 +61,11 @@ def surface_samples(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Samples spread evenly by area over all parts: (points [S,3] and normals [S,3] in their link's frame,
     link index [S] into `link_names`)."""
-    meshes = link_meshes(asset_dir, meta, link_names)
+    return _samples_of(link_meshes(asset_dir, meta, link_names), count, seed)
+
+
+def _samples_of(meshes: list[tuple[int, object]], count: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """surface_samples of already loaded `link_meshes`."""
     tri = np.concatenate([np.asarray(m.triangles) for _, m in meshes])
     normals = np.concatenate([np.asarray(m.face_normals) for _, m in meshes])
     owner = np.concatenate([np.full(len(m.faces), i) for i, m in meshes])
@@ -148,6 +156,35 @@ def label_precision(
             "labelled_without_physics": unmatched / labelled if labelled else float("nan")}
 
 
+# The last instances' agreement samples and their per-link KD-trees: a record run gates every episode of an
+# instance (2 a recipe's instance, more with retries) on the same samples, which cost ~0.2-0.3 s to make (drawer).
+_AGREEMENT_CACHE: dict[tuple, tuple[np.ndarray, dict]] = {}
+_AGREEMENT_CACHE_SIZE = 2
+
+
+def _agreement_samples(asset_dir: str | Path, meta: dict, link_names: list[str], count: int | str,
+                       seed: int) -> tuple[np.ndarray, dict]:
+    """Surface samples [S,3] (link frames) and {link index: (KD-tree of its samples, their indices)}, cached on
+    the instance's folder and URDF file (path, size, mtime), the link names, the count and the seed."""
+    from scipy.spatial import cKDTree
+
+    urdf = Path(asset_dir).resolve() / meta["urdf"]
+    st = urdf.stat()
+    key = (str(urdf), st.st_size, st.st_mtime_ns, tuple(link_names), count, int(seed))
+    hit = _AGREEMENT_CACHE.get(key)
+    if hit is not None:
+        return hit
+    meshes = link_meshes(asset_dir, meta, link_names)  # read once for the count and the samples
+    points, _, links = _samples_of(meshes, _auto_count(meshes) if count == "auto" else int(count), seed)
+    # Unbalanced trees build faster; a ball query returns the same set of samples whatever the tree's shape.
+    trees = {int(k): (cKDTree(points[links == k], balanced_tree=False, compact_nodes=False), np.flatnonzero(links == k))
+             for k in np.unique(links)}
+    while len(_AGREEMENT_CACHE) >= _AGREEMENT_CACHE_SIZE:
+        _AGREEMENT_CACHE.pop(next(iter(_AGREEMENT_CACHE)))
+    _AGREEMENT_CACHE[key] = (points, trees)
+    return points, trees
+
+
 def episode_agreement(
     asset_dir: str | Path, meta: dict, link_names: list[str], link_pose: np.ndarray, contact_position: np.ndarray,
     contact_offsets: np.ndarray, model: HandModel, hand_pose: np.ndarray, hand_shape: np.ndarray,
@@ -160,14 +197,13 @@ def episode_agreement(
 
     link_pose [T,L,7]; contact_position [C,3] with offsets [T+1]; hand_pose [T,48], hand_shape [10],
     hand_trans [T,3]; seed: the instance's `surface_sample_seed` in the store the episode goes to."""
-    from scipy.spatial import cKDTree
-
-    if count == "auto":
-        count = auto_sample_count(asset_dir, meta, link_names)
-    points, _, links = surface_samples(asset_dir, meta, link_names, int(count), seed)
-    trees = {int(k): (cKDTree(points[links == k]), np.flatnonzero(links == k)) for k in np.unique(links)}
+    points, trees = _agreement_samples(asset_dir, meta, link_names, count, seed)
     faces = np.asarray(model.f)
     verts_all = posed_vertices(model, hand_pose, hand_shape, hand_trans)
+    # Only `dist < threshold` is read: a distance is exact within exact_within and a lower bound >= exact_within
+    # beyond it, so exact_within = threshold (when below EXACT_WITHIN) labels the same samples as the label
+    # stage's EXACT_WITHIN with fewer exact passes (drawer: point_mesh_distance 0.27 -> see docs/benchmarks.md).
+    exact_within = min(EXACT_WITHIN, threshold)
     matched = total = 0
     for t in range(len(link_pose)):
         pts = contact_position[contact_offsets[t] : contact_offsets[t + 1]].astype(np.float64)
@@ -186,7 +222,7 @@ def episode_agreement(
             continue
         ids = np.fromiter(near, dtype=np.int64)
         world = np.stack([near[i] for i in ids])
-        dist, _ = point_mesh_distance(world, verts_all[t], faces, EXACT_WITHIN)
+        dist, _ = point_mesh_distance(world, verts_all[t], faces, exact_within)
         labelled = world[dist < threshold]
         if len(labelled):
             d = np.linalg.norm(pts[:, None, :] - labelled[None, :, :], axis=-1).min(axis=1)
