@@ -125,3 +125,24 @@ def test_simhand_pushes_an_object_and_ignores_itself():
     assert box.pose.p[1] < -0.45  # pushed along with the hand
     _, _, trans = hand.read_mano()
     assert abs(trans[1] + 0.45) < 0.02  # the hand still reached its target while pushing
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_keypoints_batch_is_per_frame_keypoints_bit_for_bit(hand, threads):
+    """record_episode poses an episode's keypoints in one batch (SimHand.keypoints_batch): they must be the
+    per-frame `keypoints` exactly, or a seed would no longer reproduce its stored episode; 70 frames as an
+    episode has, at 1 and 2 torch threads."""
+    import torch
+
+    keys = _script(70)
+    pose = np.stack([k[0] for k in keys])
+    trans = np.stack([k[1] for k in keys])
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        one = np.stack([hand.keypoints(p, t) for p, t in zip(pose, trans, strict=True)])
+        batch = hand.keypoints_batch(pose, trans)
+    finally:
+        torch.set_num_threads(before)
+    assert batch.shape == (70, 21, 3) and np.abs(one).max() > 0.05
+    assert np.array_equal(one, batch)

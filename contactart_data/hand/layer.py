@@ -114,7 +114,8 @@ class HandLayer(torch.nn.Module):
         rotmats: torch.Tensor | None = None,
         return_vertices: bool = True,
     ) -> HandOutput:
-        """Pose the hand: give exactly one of pose [B,48] axis-angle, pca [B,3+k] or rotmats [B,16,3,3]."""
+        """Pose the hand: give exactly one of pose [B,48] axis-angle, pca [B,3+k] or rotmats [B,16,3,3]; shape
+        [B,10], or [1,10] for one hand shape across the batch."""
         if sum(x is not None for x in (pose, pca, rotmats)) != 1:
             raise HandModelError("give exactly one of pose, pca or rotmats")
         if pca is not None:
@@ -130,9 +131,10 @@ class HandLayer(torch.nn.Module):
             shape = torch.zeros(batch, NUM_BETAS, dtype=dtype, device=device)
         if trans is None:
             trans = torch.zeros(batch, 3, dtype=dtype, device=device)
-        if shape.shape != (batch, NUM_BETAS) or trans.shape != (batch, 3):
+        if shape.shape not in ((batch, NUM_BETAS), (1, NUM_BETAS)) or trans.shape != (batch, 3):
             raise HandModelError(
-                f"shape must be [B, 10] and trans [B, 3] with B={batch}, got {tuple(shape.shape)}, {tuple(trans.shape)}"
+                f"shape must be [B, 10] or [1, 10] and trans [B, 3] with B={batch}, got {tuple(shape.shape)}, "
+                f"{tuple(trans.shape)}"
             )
 
         # 1. Shape blendshapes and rest joints. The keypoint-only path shapes just the joints and 5 tip vertices.
@@ -144,6 +146,9 @@ class HandLayer(torch.nn.Module):
             v_shaped = self.tip_template + torch.einsum("bl,vkl->bvk", shape, self.tip_shapedirs)
             joints_rest = self.J_template + torch.einsum("bl,jkl->bjk", shape, self.J_shapedirs)
             posedirs, weights = self.tip_posedirs, self.tip_weights
+        # One shape [1, 10] for the whole batch is shaped once and broadcast: each frame then gets bit for bit
+        # what a batch of one gives (a [B, 10] einsum rounds differently from a [1, 10] one; test_hand_sim.py).
+        v_shaped, joints_rest = v_shaped.expand(batch, -1, -1), joints_rest.expand(batch, -1, -1)
 
         # 2. Pose-corrective blendshapes from the 15 non-root rotations.
         eye = torch.eye(3, dtype=dtype, device=device)
