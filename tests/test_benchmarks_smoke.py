@@ -35,7 +35,7 @@ SMOKE = {
         r"loop / bare = \d+\.\d{3}$",
     ),
     "record_bench.py": (
-        ["--episodes", "1", "--categories", "laptop"],
+        ["--episodes", "1", "--categories", "laptop", "--clock", "cpu"],
         r"^laptop\s+[\d.]+\s+[\d.]+\s+\d+\s+\d+\s+\d+\.\d\d\s+\d+\s+\d+\.\d\d$",
     ),
     "render_bench.py": (

@@ -197,6 +197,30 @@ def test_planted_physics_label_mismatch_is_caught(tmp_path):
     assert not qa_bad["passed"]
 
 
+def test_points_within_is_point_mesh_distance_below_threshold(hand):
+    """points_within (brute force, record's gate) decides `dist < threshold` exactly as point_mesh_distance's
+    exact distances do: 3000 points around the hand (more than one block), points on its surface, and points
+    placed at the threshold's float neighbours."""
+    from contactart_data.contact.distance import points_within
+
+    verts, faces = hand
+    rng = np.random.default_rng(3)
+    on = verts[faces[:200]].mean(axis=1)  # face centroids: on the surface
+    points = np.concatenate([verts.mean(axis=0) + rng.normal(scale=0.03, size=(3000, 3)), on])
+    for threshold in (0.002, 0.005, 0.01):
+        dist, exact = point_mesh_distance(points, verts, faces, exact_within=threshold)
+        ref = dist < threshold
+        assert exact[ref].all() and 100 < ref.sum() < len(points)
+        assert np.array_equal(points_within(points, verts, faces, threshold), ref), threshold
+        # At the boundary: thresholds a float step either side of some points' exact distances.
+        picked = np.flatnonzero(exact & (dist > 0.001))[:20]
+        for d in dist[picked]:
+            for t in (np.nextafter(d, 0), d, np.nextafter(d, 1)):
+                got = points_within(points[picked], verts, faces, float(t))
+                want = point_mesh_distance(points[picked], verts, faces, exact_within=float(t))[0] < t
+                assert np.array_equal(got, want), t
+
+
 def test_record_gate_agreement_is_the_label_stage_definition(tmp_path):
     """record's physics/label agreement gate (`episode_agreement`: only samples near a PhysX contact, exact
     distances only up to the threshold, samples and trees cached per instance) gives exactly what labelling every

@@ -178,6 +178,48 @@ def point_mesh_distance(
     return dist, exact
 
 
+_WITHIN_BLOCK = 256
+
+
+def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared distances [N, M] between points a [N,3] and b [M,3], as |a|^2 + |b|^2 - 2 a.b (one small matmul,
+    ~10x cheaper than the [N, M, 3] differences). Its rounding (~1e-16 m^2 on hand-sized coordinates: < 1e-12 m on a
+    distance of 0.1 mm, < 1e-8 m at any distance) is far inside CENTROID_SLACK, and it only bounds which faces get the exact pass."""
+    sq = (a * a).sum(1)[:, None] + (b * b).sum(1)[None] - 2.0 * (a @ b.T)
+    return np.maximum(sq, 0.0)
+
+
+def points_within(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, threshold: float) -> np.ndarray:
+    """Which points [N,3] lie closer than `threshold` to the triangle mesh [N] (bool): exactly
+    `point_mesh_distance(points, vertices, faces, exact_within)[0] < threshold` for any exact_within >=
+    threshold, by brute force over the vertices and face centroids instead of KD-trees.
+
+    For a few points against each posed mesh (record's physics/label agreement gate: ~60 points a frame), where
+    building the trees costs more than the queries (drawer: 6.4 -> see docs/benchmarks.md). The candidate faces
+    are a superset of `point_mesh_distance`'s (every face that can hold the minimum), and the distances are the
+    same per-pair computation, so the minimum is the same float."""
+    points = np.asarray(points, dtype=np.float64)
+    mesh = MeshIndex(vertices, faces)
+    if len(points) > _WITHIN_BLOCK:  # bounded memory: [block, F] centroid distances at a time
+        return np.concatenate([points_within(points[i : i + _WITHIN_BLOCK], mesh.vertices, mesh.faces, threshold)
+                               for i in range(0, len(points), _WITHIN_BLOCK)])
+    out = np.zeros(len(points), dtype=bool)
+    if not len(points):
+        return out
+    nearest = np.sqrt(_sq_dist(points, mesh.vertices).min(axis=1))
+    # A surface point lies within the longest edge of a vertex: beyond threshold + that, no point can be within.
+    idx = np.flatnonzero(nearest <= threshold + mesh.max_edge + CENTROID_SLACK)
+    if not idx.size:
+        return out
+    # `_within`'s rule over all faces: a face whose centroid is farther than (nearest vertex + its radius) cannot
+    # hold the minimum; the face of the nearest vertex always stays.
+    centroid_dist = np.sqrt(_sq_dist(points[idx], mesh.centroids))  # [M, F]
+    rows, cols = np.nonzero(centroid_dist <= nearest[idx, None] + mesh.radius[None] + CENTROID_SLACK)
+    best = _min_over_pairs(points[idx], mesh.vertices, mesh.faces, rows, cols)
+    out[idx] = best < threshold
+    return out
+
+
 def _within(cand: np.ndarray, centroid_dist: np.ndarray, nearest: np.ndarray, radius: np.ndarray) -> np.ndarray:
     """Candidate faces [M,K] with those that cannot hold the minimum set to -1: face i's centroid is farther than
     nearest [M] (the nearest vertex's distance) + its radius [F] (its points' largest distance to the centroid).

@@ -8,7 +8,7 @@ import numpy as np
 
 from contactart_data.assets import read_urdf
 from contactart_data.assets.mesh import link_mesh
-from contactart_data.contact.distance import point_mesh_distance
+from contactart_data.contact.distance import point_mesh_distance, points_within
 from contactart_data.conventions.frames import pose_from_pq
 from contactart_data.conventions.seeds import stable_seed
 from contactart_data.hand import HandModel
@@ -200,10 +200,11 @@ def episode_agreement(
     points, trees = _agreement_samples(asset_dir, meta, link_names, count, seed)
     faces = np.asarray(model.f)
     verts_all = posed_vertices(model, hand_pose, hand_shape, hand_trans)
-    # Only `dist < threshold` is read: a distance is exact within exact_within and a lower bound >= exact_within
-    # beyond it, so exact_within = threshold (when below EXACT_WITHIN) labels the same samples as the label
-    # stage's EXACT_WITHIN with fewer exact passes (drawer: point_mesh_distance 0.27 -> see docs/benchmarks.md).
-    exact_within = min(EXACT_WITHIN, threshold)
+    # Only `dist < threshold` is read. Up to EXACT_WITHIN the label stage's distances are exact, and
+    # points_within decides `dist < threshold` exactly as they would, by brute force over the few samples near a
+    # PhysX contact (~60 a frame) instead of building KD-trees on every frame's hand (drawer: 6.4 -> 1.x ms a
+    # frame, docs/benchmarks.md). Beyond EXACT_WITHIN the label stage's lower bounds are kept as they are.
+    exact = threshold <= EXACT_WITHIN
     matched = total = 0
     for t in range(len(link_pose)):
         pts = contact_position[contact_offsets[t] : contact_offsets[t + 1]].astype(np.float64)
@@ -222,8 +223,11 @@ def episode_agreement(
             continue
         ids = np.fromiter(near, dtype=np.int64)
         world = np.stack([near[i] for i in ids])
-        dist, _ = point_mesh_distance(world, verts_all[t], faces, exact_within)
-        labelled = world[dist < threshold]
+        if exact:
+            labelled = world[points_within(world, verts_all[t], faces, threshold)]
+        else:
+            dist, _ = point_mesh_distance(world, verts_all[t], faces, EXACT_WITHIN)
+            labelled = world[dist < threshold]
         if len(labelled):
             d = np.linalg.norm(pts[:, None, :] - labelled[None, :, :], axis=-1).min(axis=1)
             matched += int((d <= radius).sum())
