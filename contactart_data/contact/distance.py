@@ -192,31 +192,47 @@ def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def points_within(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, threshold: float) -> np.ndarray:
     """Which points [N,3] lie closer than `threshold` to the triangle mesh [N] (bool): exactly
     `point_mesh_distance(points, vertices, faces, exact_within)[0] < threshold` for any exact_within >=
-    threshold, by brute force over the vertices and face centroids instead of KD-trees.
+    threshold. One frame of `points_within_frames`."""
+    return points_within_frames([points], np.asarray(vertices, dtype=np.float64)[None], faces, threshold)[0]
+
+
+def points_within_frames(points: list[np.ndarray], vertices: np.ndarray, faces: np.ndarray,
+                         threshold: float) -> list[np.ndarray]:
+    """`points_within` for T frames of one mesh: points[t] [N_t,3] against vertices [T,V,3] (faces [F,3]
+    shared), a bool [N_t] each.
 
     For a few points against each posed mesh (record's physics/label agreement gate: ~60 points a frame), where
-    building the trees costs more than the queries (drawer: 6.4 -> see docs/benchmarks.md). The candidate faces
-    are a superset of `point_mesh_distance`'s (every face that can hold the minimum), and the distances are the
-    same per-pair computation, so the minimum is the same float."""
-    points = np.asarray(points, dtype=np.float64)
-    mesh = MeshIndex(vertices, faces)
-    if len(points) > _WITHIN_BLOCK:  # bounded memory: [block, F] centroid distances at a time
-        return np.concatenate([points_within(points[i : i + _WITHIN_BLOCK], mesh.vertices, mesh.faces, threshold)
-                               for i in range(0, len(points), _WITHIN_BLOCK)])
-    out = np.zeros(len(points), dtype=bool)
-    if not len(points):
-        return out
-    nearest = np.sqrt(_sq_dist(points, mesh.vertices).min(axis=1))
-    # A surface point lies within the longest edge of a vertex: beyond threshold + that, no point can be within.
-    idx = np.flatnonzero(nearest <= threshold + mesh.max_edge + CENTROID_SLACK)
-    if not idx.size:
-        return out
-    # `_within`'s rule over all faces: a face whose centroid is farther than (nearest vertex + its radius) cannot
-    # hold the minimum; the face of the nearest vertex always stays.
-    centroid_dist = np.sqrt(_sq_dist(points[idx], mesh.centroids))  # [M, F]
-    rows, cols = np.nonzero(centroid_dist <= nearest[idx, None] + mesh.radius[None] + CENTROID_SLACK)
-    best = _min_over_pairs(points[idx], mesh.vertices, mesh.faces, rows, cols)
-    out[idx] = best < threshold
+    building `point_mesh_distance`'s KD-trees per frame costs more than the queries: brute force over the
+    vertices and face centroids, with every frame's centroids, radii and longest edge in one vectorised pass.
+    The candidate faces are a superset of `point_mesh_distance`'s (every face that can hold the minimum), and the
+    distances are the same per-pair computation, so the minimum is the same float."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    corners = [vertices[:, faces[:, i]] for i in range(3)]  # [T, F, 3] each
+    centroids = (corners[0] + corners[1] + corners[2]) / 3  # MeshIndex.centroids, bit for bit
+    sq = [np.einsum("tfk,tfk->tf", c - centroids, c - centroids) for c in corners]
+    radius = np.sqrt(np.maximum(np.maximum(sq[0], sq[1]), sq[2]))  # [T, F], as MeshIndex.radius
+    edges = mesh_edges(faces)
+    d = vertices[:, edges[:, 0]] - vertices[:, edges[:, 1]]
+    max_edge = np.sqrt(np.einsum("tek,tek->te", d, d).max(axis=1))  # [T]
+    out = []
+    for t, pts in enumerate(points):
+        pts = np.asarray(pts, dtype=np.float64)
+        mask = np.zeros(len(pts), dtype=bool)
+        for lo in range(0, len(pts), _WITHIN_BLOCK):  # bounded memory: [block, F] centroid distances at a time
+            block = pts[lo : lo + _WITHIN_BLOCK]
+            nearest = np.sqrt(_sq_dist(block, vertices[t]).min(axis=1))
+            # A surface point lies within the longest edge of a vertex: beyond threshold + that, none is within.
+            idx = np.flatnonzero(nearest <= threshold + max_edge[t] + CENTROID_SLACK)
+            if not idx.size:
+                continue
+            # `_within`'s rule over all faces: a face whose centroid is farther than (nearest vertex + its
+            # radius) cannot hold the minimum; the face of the nearest vertex always stays.
+            centroid_dist = np.sqrt(_sq_dist(block[idx], centroids[t]))  # [M, F]
+            rows, cols = np.nonzero(centroid_dist <= nearest[idx, None] + radius[t][None] + CENTROID_SLACK)
+            best = _min_over_pairs(block[idx], vertices[t], faces, rows, cols)
+            mask[lo + idx] = best < threshold
+        out.append(mask)
     return out
 
 

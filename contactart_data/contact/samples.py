@@ -8,7 +8,7 @@ import numpy as np
 
 from contactart_data.assets import read_urdf
 from contactart_data.assets.mesh import link_mesh
-from contactart_data.contact.distance import point_mesh_distance, points_within
+from contactart_data.contact.distance import point_mesh_distance, points_within_frames
 from contactart_data.conventions.frames import pose_from_pq
 from contactart_data.conventions.seeds import stable_seed
 from contactart_data.hand import HandModel
@@ -201,11 +201,12 @@ def episode_agreement(
     faces = np.asarray(model.f)
     verts_all = posed_vertices(model, hand_pose, hand_shape, hand_trans)
     # Only `dist < threshold` is read. Up to EXACT_WITHIN the label stage's distances are exact, and
-    # points_within decides `dist < threshold` exactly as they would, by brute force over the few samples near a
-    # PhysX contact (~60 a frame) instead of building KD-trees on every frame's hand (drawer: 6.4 -> 1.x ms a
-    # frame, docs/benchmarks.md). Beyond EXACT_WITHIN the label stage's lower bounds are kept as they are.
+    # points_within_frames decides `dist < threshold` exactly as they would, by brute force over the few samples near a
+    # PhysX contact (~60 a frame), all frames' hand geometry in one pass, instead of building KD-trees on every
+    # frame's hand (docs/benchmarks.md, "Record"). Beyond EXACT_WITHIN: the label stage's lower bounds, as they are.
     exact = threshold <= EXACT_WITHIN
     matched = total = 0
+    frames: list[tuple[int, np.ndarray, np.ndarray]] = []  # (frame, PhysX points, samples near them)
     for t in range(len(link_pose)):
         pts = contact_position[contact_offsets[t] : contact_offsets[t + 1]].astype(np.float64)
         if not len(pts):
@@ -219,15 +220,18 @@ def episode_agreement(
             hits = sorted({j for row in tree.query_ball_point(local, radius) for j in row})
             for j in hits:
                 near[int(index[j])] = rot @ points[index[j]] + trans
-        if not near:
-            continue
-        ids = np.fromiter(near, dtype=np.int64)
-        world = np.stack([near[i] for i in ids])
-        if exact:
-            labelled = world[points_within(world, verts_all[t], faces, threshold)]
-        else:
-            dist, _ = point_mesh_distance(world, verts_all[t], faces, EXACT_WITHIN)
-            labelled = world[dist < threshold]
+        if near:
+            ids = np.fromiter(near, dtype=np.int64)
+            frames.append((t, pts, np.stack([near[i] for i in ids])))
+    if not frames:
+        return matched / total if total else float("nan")
+    if exact:
+        within = points_within_frames([w for _, _, w in frames], verts_all[[t for t, _, _ in frames]], faces,
+                                      threshold)
+    else:
+        within = [point_mesh_distance(w, verts_all[t], faces, EXACT_WITHIN)[0] < threshold for t, _, w in frames]
+    for (_, pts, world), inside in zip(frames, within, strict=True):
+        labelled = world[inside]
         if len(labelled):
             d = np.linalg.norm(pts[:, None, :] - labelled[None, :, :], axis=-1).min(axis=1)
             matched += int((d <= radius).sum())
