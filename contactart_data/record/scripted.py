@@ -19,7 +19,9 @@ PHASES = ("approach", "close", "open", "release", "withdraw")
 
 def min_jerk(s: np.ndarray | float) -> np.ndarray | float:
     """Minimum-jerk profile 10s^3 - 15s^4 + 6s^5 on [0, 1]."""
-    s = np.clip(s, 0.0, 1.0)
+    # np.minimum/np.maximum select exactly what np.clip does (and keep its np.float64 for a float), without its
+    # ~10 us wrapper: this runs every physics step.
+    s = np.minimum(np.maximum(s, 0.0), 1.0)
     return s**3 * (10 - 15 * s + 6 * s**2)
 
 
@@ -396,10 +398,10 @@ class ScriptedOperator:
         flex = (pre + (full - pre) * closure) * self.params.finger_flex
         for j in _FINGERS:
             lo, hi = JOINT_LIMITS[j, 2]
-            euler[j, 2] = np.clip(flex * (0.8 if j in (3, 6, 9, 12) else 1.0), lo, hi)
+            euler[j, 2] = min(max(flex * (0.8 if j in (3, 6, 9, 12) else 1.0), lo), hi)  # = np.clip, 20x cheaper
         thumb = self.params.thumb_flex if self._press else self.params.thumb_flex + 0.3 * closure
         for j in _THUMB:
-            euler[j] = np.clip([0.2, 0.2, thumb], JOINT_LIMITS[j, :, 0], JOINT_LIMITS[j, :, 1])
+            euler[j] = np.minimum(np.maximum([0.2, 0.2, thumb], JOINT_LIMITS[j, :, 0]), JOINT_LIMITS[j, :, 1])
         return _euler_to_aa(euler[1:])
 
     def phase(self, t: float) -> str:
