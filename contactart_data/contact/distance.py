@@ -73,6 +73,25 @@ def mesh_edges(faces: np.ndarray) -> np.ndarray:
     return edges
 
 
+def longest_edge(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The longest edge of vertices [..., V, 3] -> [...]: each edge once (a hand's 3678 instead of 3 x 2452 face
+    sides), squared, one sqrt, which is the same float as the largest norm of every side."""
+    edges = mesh_edges(faces)
+    d = vertices[..., edges[:, 0], :] - vertices[..., edges[:, 1], :]
+    return np.sqrt((d * d).sum(-1).max(axis=-1))
+
+
+def face_centroids(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Face centroids [..., F, 3] of vertices [..., V, 3], bit for bit vertices[faces].mean(axis=-2)."""
+    return (vertices[..., faces[:, 0], :] + vertices[..., faces[:, 1], :] + vertices[..., faces[:, 2], :]) / 3
+
+
+def face_radii(vertices: np.ndarray, faces: np.ndarray, centroids: np.ndarray) -> np.ndarray:
+    """Each face's largest vertex distance to its centroid [..., F]: every point of the face lies within it."""
+    sq = [((vertices[..., faces[:, i], :] - centroids) ** 2).sum(-1) for i in range(3)]
+    return np.sqrt(np.maximum(np.maximum(sq[0], sq[1]), sq[2]))
+
+
 class MeshIndex:
     """What `point_mesh_distance` derives from one posed mesh (box, KD-trees, longest edge, face centroids and
     radii), each built on first use and kept: the label stage asks about the same hand frame from every view and
@@ -91,24 +110,15 @@ class MeshIndex:
 
     @cached_property
     def max_edge(self) -> float:
-        """The longest edge: each edge once (a hand's 3678 instead of 3 x 2452 face sides), squared, one sqrt,
-        which is the same float as the largest norm of every side."""
-        edges = mesh_edges(self.faces)
-        d = self.vertices[edges[:, 0]] - self.vertices[edges[:, 1]]
-        return float(np.sqrt((d * d).sum(-1).max()))
+        return float(longest_edge(self.vertices, self.faces))
 
     @cached_property
     def centroids(self) -> np.ndarray:
-        """Face centroids [F, 3], bit for bit vertices[faces].mean(axis=1)."""
-        v, f = self.vertices, self.faces
-        return (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3
+        return face_centroids(self.vertices, self.faces)
 
     @cached_property
     def radius(self) -> np.ndarray:
-        """Each face's largest vertex distance to its centroid [F]: every point of the face lies within it."""
-        v, f, c = self.vertices, self.faces, self.centroids
-        sq = [((v[f[:, i]] - c) ** 2).sum(-1) for i in range(3)]
-        return np.sqrt(np.maximum(np.maximum(sq[0], sq[1]), sq[2]))
+        return face_radii(self.vertices, self.faces, self.centroids)
 
     @cached_property
     def centroid_tree(self) -> cKDTree:
@@ -208,13 +218,10 @@ def points_within_frames(points: list[np.ndarray], vertices: np.ndarray, faces: 
     distances are the same per-pair computation, so the minimum is the same float."""
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
-    corners = [vertices[:, faces[:, i]] for i in range(3)]  # [T, F, 3] each
-    centroids = (corners[0] + corners[1] + corners[2]) / 3  # MeshIndex.centroids, bit for bit
-    sq = [np.einsum("tfk,tfk->tf", c - centroids, c - centroids) for c in corners]
-    radius = np.sqrt(np.maximum(np.maximum(sq[0], sq[1]), sq[2]))  # [T, F], as MeshIndex.radius
-    edges = mesh_edges(faces)
-    d = vertices[:, edges[:, 0]] - vertices[:, edges[:, 1]]
-    max_edge = np.sqrt(np.einsum("tek,tek->te", d, d).max(axis=1))  # [T]
+    # MeshIndex's per-frame geometry, for every frame at once: [T, F, 3], [T, F], [T].
+    centroids = face_centroids(vertices, faces)
+    radius = face_radii(vertices, faces, centroids)
+    max_edge = longest_edge(vertices, faces)
     out = []
     for t, pts in enumerate(points):
         pts = np.asarray(pts, dtype=np.float64)

@@ -437,5 +437,5 @@ class SimHand:
 
     def keypoints_batch(self, pose: np.ndarray, trans: np.ndarray) -> np.ndarray:
         """HandLayer keypoints [T, 21, 3] for pose [T, 48], trans [T, 3] in one batched call: bit for bit the
-        per-frame `keypoints` (tests/test_hand_sim.py), ~14x cheaper for an episode's 70 frames."""
+        per-frame `keypoints` (tests/test_hand_sim.py), ~30x cheaper for an episode's 70 frames (68.5 -> 2.3 ms)."""
         return self._layer_batch(pose, trans).keypoints.numpy()

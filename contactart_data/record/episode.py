@@ -131,7 +131,7 @@ def record_episode(
             scene.hand.set_target(pose, trans)
             scene.step(1)
             step += 1
-        frames.append(scene.state(keypoints=False))
+        frames.append(scene.state())
     # The recorded frames' keypoints in one batched MANO call: bit for bit the per-frame ones, ~2 ms a frame less.
     keypoints = scene.hand.keypoints_batch(np.stack([f.hand_pose for f in frames]),
                                            np.stack([f.hand_trans for f in frames]))

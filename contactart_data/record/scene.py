@@ -35,7 +35,6 @@ class FrameState:
     qvel: np.ndarray  # [J]
     hand_pose: np.ndarray  # [48]
     hand_trans: np.ndarray  # [3]
-    hand_keypoints: np.ndarray | None  # [21, 3]; None from state(keypoints=False)
     hand_qpos: np.ndarray  # [H]
     contacts: np.ndarray  # [C, 13]: position 3, normal 3, impulse 3, separation 1, hand link, object link, 0
 
@@ -100,9 +99,9 @@ class RecordScene:
         order = np.lexsort((out[:, 2], out[:, 1], out[:, 0], out[:, 11], out[:, 10]))
         return out[order]
 
-    def state(self, keypoints: bool = True) -> FrameState:
-        """The current state of object and hand; keypoints=False leaves hand_keypoints None, for a caller that
-        poses all its frames' keypoints in one batch (`SimHand.keypoints_batch`, as record_episode does)."""
+    def state(self) -> FrameState:
+        """The current state of object and hand (the hand's keypoints are posed from hand_pose and hand_trans
+        for all frames at once: `SimHand.keypoints_batch`, as record_episode does)."""
         link_pose = np.array([[*link.entity_pose.p, *link.entity_pose.q] for link in self.object.links])
         pose, _, trans = self.hand.read_mano()
         return FrameState(
@@ -111,7 +110,6 @@ class RecordScene:
             qvel=np.asarray(self.object.get_qvel(), dtype=np.float64),
             hand_pose=pose,
             hand_trans=trans,
-            hand_keypoints=self.hand.keypoints(pose, trans) if keypoints else None,
             hand_qpos=self.hand.qpos(),
             contacts=self.contacts(),
         )
