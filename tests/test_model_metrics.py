@@ -226,6 +226,28 @@ def test_rotation_error_axes_and_camera_azimuth_of_tools():
     assert np.allclose(tool.camera_azimuth(rot, center), [0, 180, 90], atol=1e-6)
 
 
+def test_articulation_errors_of_tools_split_the_turn_about_the_joint_from_the_swing():
+    """tools/rotation_errors.py's joint split (docs/results.md, issue 15's why on microwave): a child turned
+    about the parent's joint axis by a wrong angle and tilted off it by a known swing gives back both angles,
+    and the joint axis is found from the true relative rotations whatever its sign."""
+    from scipy.spatial.transform import Rotation
+
+    tool = _tool("rotation_errors")
+    axis = np.array([0.0, 0.6, -0.8])
+    perp = np.array([1.0, 0.0, 0.0])
+    theta = np.radians([20.0, 45.0, 80.0, -30.0, 120.0])
+    rel_true = Rotation.from_rotvec(theta[:, None] * axis).as_matrix()
+    found = tool.joint_axis(rel_true)
+    assert np.allclose(np.abs(found @ axis), 1.0, atol=1e-9)
+    err = np.array([0.0, 10.0, -25.0, 170.0, 5.0])                # degrees about the axis
+    swing = np.array([0.0, 3.0, 15.0, 40.0, 90.0])               # degrees off it
+    rel_pred = (Rotation.from_rotvec(np.radians(swing)[:, None] * perp)
+                * Rotation.from_rotvec((theta + np.radians(err))[:, None] * axis)).as_matrix()
+    about, off = tool.articulation_errors(rel_pred, rel_true, found)
+    assert np.allclose(about, np.abs(err), atol=1e-6) and np.allclose(off, swing, atol=1e-6)
+    assert tool.joint_axis(np.repeat(np.eye(3)[None], 4, 0)) is None     # a prismatic joint: no axis
+
+
 def test_results_table_of_tools_merges_one_file_per_category(tmp_path, capsys, monkeypatch):
     """tools/results_table.py NAME=A,B (docs/results.md, issue 14's per-category evaluations): one column holding
     both files' categories, its Average their unweighted mean; a category in two files is a one-line error."""

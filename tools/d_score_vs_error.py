@@ -4,9 +4,11 @@ follows the pose error (docs/results.md, issue 15: "Why TTA fails where it fails
     python tools/d_score_vs_error.py CHECKPOINT DATASET --category laptop [--split val] [--at v1]
 
 Prints D's score (1: looks like ground truth, 0: looks estimated) of the true boxes, of the true poses with the
-category-mean box (what the estimator's boxes are built from), and of the estimator's boxes with the true
-and with the predicted mask (TTA's); then the Spearman correlation between D's score of a frame's estimate
-and the frame's mean rotation error, and D's mean score by error band. One thread, a few seconds.
+category-mean box (what the estimator's boxes are built from), of the estimator's boxes with the true and with
+the predicted mask (TTA's), and of the estimates with the true R (s and T refitted) or with the true s and T;
+then the Spearman correlation between D's score of a frame's estimate and the frame's mean rotation error, and
+D's mean score by error band; last, D's score of the true boxes turned as a whole about the first slot's up
+and front axes (what D can see at all). One thread, a few seconds.
 """
 
 from __future__ import annotations
@@ -19,12 +21,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
+from contactart_data.conventions.slots import SEG_FIRST_PART  # noqa: E402
 from contactart_data.model.checkpoint import load_checkpoint, load_discriminator, resolve_checkpoint  # noqa: E402
 from contactart_data.model.data import load_samples  # noqa: E402
-from contactart_data.model.estimator import differentiable_boxes, predicted_visible  # noqa: E402
+from contactart_data.model.estimator import differentiable_boxes, predicted_visible, slot_nocs  # noqa: E402
 from contactart_data.model.evaluate import true_slot_mask  # noqa: E402
-from contactart_data.model.geometry import posed_boxes, rot6d_to_matrix  # noqa: E402
+from contactart_data.model.geometry import posed_boxes, rot6d_to_matrix, scale_translation  # noqa: E402
 from contactart_data.model.metrics import MIN_POINTS, rotation_error_deg  # noqa: E402
+
+TURNS_DEG = (0, 15, 30, 60, 90)
+
+
+def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """(B, 3, 3) turns by angle (B,) radians about unit axes (B, 3) (Rodrigues)."""
+    k = torch.zeros(axis.shape[0], 3, 3, dtype=axis.dtype)
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    k = k - k.transpose(1, 2)
+    a = angle.to(axis.dtype)[:, None, None]
+    return torch.eye(3, dtype=axis.dtype) + a.sin() * k + (1 - a.cos()) * (k @ k)
 
 
 def _rank(x: torch.Tensor) -> torch.Tensor:
@@ -54,8 +68,19 @@ def main() -> None:
         mask_pred = predicted_visible(out, b["n_valid"], MIN_POINTS)
         mean_posed = posed_boxes(mean_box.expand(len(s), -1, -1, -1), b["part_rot"], b["part_nocs_scale"],
                                  b["part_nocs_trans"])
+        # Which part of an estimate D keys on: the estimate with its rotation replaced by the truth (s and T
+        # refitted with the true R, as the estimator would have fitted them), and the estimated R with the
+        # true s and T.
+        canon = mean_box.expand(len(s), -1, -1, -1)
+        prob = out["seg_logits"].softmax(-1)[..., SEG_FIRST_PART:].transpose(1, 2)
+        rot_true = b["part_rot"].to(prob)
+        s_fit, t_fit = scale_translation(b["points"], slot_nocs(out["nocs"]), prob, rot_true)
+        true_r = posed_boxes(canon, rot_true, s_fit, t_fit)
+        est_r = posed_boxes(canon, rot6d_to_matrix(out["rot6d"]), b["part_nocs_scale"], b["part_nocs_trans"])
         rows = {"true boxes": disc(b["boxes"], mask_gt),
                 "true poses, category-mean box": disc(mean_posed, mask_gt),
+                "true R, fitted s and T, true mask": disc(true_r, mask_gt),
+                "estimated R, true s and T, true mask": disc(est_r, mask_gt),
                 "estimates, true mask": disc(fake, mask_gt),
                 "estimates, predicted mask (TTA's)": disc(fake, mask_pred)}
     print(f"{args.category} {args.split}: {len(s)} clouds, D of {ck}")
@@ -73,6 +98,20 @@ def main() -> None:
         sel = ok & (frame_err >= lo) & (frame_err < hi)
         mean = f"{float(score[sel].mean()):.3f}" if sel.any() else "-"
         print(f"  frame R_err in [{lo}, {hi})°: {int(sel.sum()):4d} frames, D's score {mean}")
+    # What D can see at all: the true boxes turned as a whole about the first slot's own up axis (+z, a yaw)
+    # and about its front axis (+x, a tilt), by the same angles. A layout prior cannot correct an error it
+    # scores as high as the truth.
+    print("  the true boxes turned as a whole about the first slot's centre, D's mean score:")
+    with torch.no_grad():
+        centre = b["boxes"][:, :1].mean(dim=2, keepdim=True)                  # (B, 1, 1, 3)
+        for name, col in (("up (+z, yaw)", 2), ("front (+x, tilt)", 0)):
+            axis = b["part_rot"][:, 0, :, col]                                 # (B, 3), camera frame
+            got = []
+            for deg in TURNS_DEG:
+                turn = axis_angle_matrix(axis, torch.full(axis.shape[:1], float(deg)).deg2rad())
+                turned = torch.einsum("bij,bpkj->bpki", turn, b["boxes"] - centre) + centre
+                got.append(f"{deg}° {float(disc(turned, mask_gt).mean()):.3f}")
+            print(f"    about its {name:17s} " + ", ".join(got))
 
 
 if __name__ == "__main__":
