@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 
 from contactart_data.conventions.slots import SEG_FIRST_PART  # noqa: E402
+from contactart_data.hand.rotations import axis_angle_to_matrix  # noqa: E402
 from contactart_data.model.checkpoint import load_checkpoint, load_discriminator, resolve_checkpoint  # noqa: E402
 from contactart_data.model.data import load_samples  # noqa: E402
 from contactart_data.model.estimator import differentiable_boxes, predicted_visible, slot_nocs  # noqa: E402
@@ -30,15 +31,6 @@ from contactart_data.model.geometry import posed_boxes, rot6d_to_matrix, scale_t
 from contactart_data.model.metrics import MIN_POINTS, rotation_error_deg  # noqa: E402
 
 TURNS_DEG = (0, 15, 30, 60, 90)
-
-
-def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """(B, 3, 3) turns by angle (B,) radians about unit axes (B, 3) (Rodrigues)."""
-    k = torch.zeros(axis.shape[0], 3, 3, dtype=axis.dtype)
-    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
-    k = k - k.transpose(1, 2)
-    a = angle.to(axis.dtype)[:, None, None]
-    return torch.eye(3, dtype=axis.dtype) + a.sin() * k + (1 - a.cos()) * (k @ k)
 
 
 def _rank(x: torch.Tensor) -> torch.Tensor:
@@ -66,12 +58,11 @@ def main() -> None:
         fake = differentiable_boxes(out, b["points"], mean_box)
         mask_gt = true_slot_mask(b)
         mask_pred = predicted_visible(out, b["n_valid"], MIN_POINTS)
-        mean_posed = posed_boxes(mean_box.expand(len(s), -1, -1, -1), b["part_rot"], b["part_nocs_scale"],
-                                 b["part_nocs_trans"])
+        canon = mean_box.expand(len(s), -1, -1, -1)
+        mean_posed = posed_boxes(canon, b["part_rot"], b["part_nocs_scale"], b["part_nocs_trans"])
         # Which part of an estimate D keys on: the estimate with its rotation replaced by the truth (s and T
         # refitted with the true R, as the estimator would have fitted them), and the estimated R with the
         # true s and T.
-        canon = mean_box.expand(len(s), -1, -1, -1)
         prob = out["seg_logits"].softmax(-1)[..., SEG_FIRST_PART:].transpose(1, 2)
         rot_true = b["part_rot"].to(prob)
         s_fit, t_fit = scale_translation(b["points"], slot_nocs(out["nocs"]), prob, rot_true)
@@ -108,7 +99,7 @@ def main() -> None:
             axis = b["part_rot"][:, 0, :, col]                                 # (B, 3), camera frame
             got = []
             for deg in TURNS_DEG:
-                turn = axis_angle_matrix(axis, torch.full(axis.shape[:1], float(deg)).deg2rad())
+                turn = axis_angle_to_matrix(axis * torch.tensor(float(deg)).deg2rad())
                 turned = torch.einsum("bij,bpkj->bpki", turn, b["boxes"] - centre) + centre
                 got.append(f"{deg}° {float(disc(turned, mask_gt).mean()):.3f}")
             print(f"    about its {name:17s} " + ", ".join(got))

@@ -100,20 +100,17 @@ def main() -> None:
     except (CheckpointError, ContactArtError, FileNotFoundError) as exc:
         ap.exit(2, f"error: {exc}\n")
     gen = torch.Generator().manual_seed(0)
-    pred, true, center, slot = [], [], [], []
-    frame_pred, frame_true, frame_mask = [], [], []
+    # Per frame and slot (F, P, ...); the evaluated (frame, slot) pairs are the mask's, in row-major order.
+    fp, ft, fc, fm = [], [], [], []
     for start in range(0, len(samples), 64):
         b = samples.batch(range(start, min(len(samples), start + 64)))
         res = predict(net, b["points"], box, cfg, generator=gen)
-        m = evaluated_pairs(b)
-        pred.append(res["rot"][m].double().numpy())
-        true.append(b["part_rot"][m].double().numpy())
-        center.append(b["part_center"][m].double().numpy())
-        slot.append(torch.nonzero(m)[:, 1].numpy())
-        frame_pred.append(res["rot"].double().numpy())
-        frame_true.append(b["part_rot"].double().numpy())
-        frame_mask.append(m.numpy())
-    pred, true, center, slot = (np.concatenate(x) for x in (pred, true, center, slot))
+        fp.append(res["rot"].double().numpy())
+        ft.append(b["part_rot"].double().numpy())
+        fc.append(b["part_center"].double().numpy())
+        fm.append(evaluated_pairs(b).numpy())
+    fp, ft, fc, fm = (np.concatenate(x) for x in (fp, ft, fc, fm))
+    pred, true, center, slot = fp[fm], ft[fm], fc[fm], np.nonzero(fm)[1]
     ang, axis = error_angles_axes(pred, true)
     print(f"{cat}, {args.split} split of {args.dataset}: {len(ang)} pairs\n")
     print("| slot | pairs | median R_err | mean | < 10° | < 20° | > 90° | > 150° | error axis, errors > 60°: "
@@ -135,7 +132,6 @@ def main() -> None:
         if k.any():
             print(f"| {lo:.0f}-{min(hi, 180):.0f}° | {int(k.sum())} | {np.median(ang[first][k]):.1f} | "
                   f"{ang[first][k].mean():.1f} |")
-    fp, ft, fm = (np.concatenate(x) for x in (frame_pred, frame_true, frame_mask))
     rows = []
     for k, name in enumerate(slot_names(cat)[1:], start=1):
         both = fm[:, 0] & fm[:, k]
