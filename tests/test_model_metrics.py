@@ -267,3 +267,27 @@ def test_results_table_of_tools_merges_one_file_per_category(tmp_path, capsys, m
     with pytest.raises(SystemExit) as exc:
         tool.main()
     assert exc.value.code == 2 and "category laptop is in more than one of its files" in capsys.readouterr().err
+
+
+def test_results_table_of_tools_gives_mean_and_std_over_seeds(tmp_path, capsys, monkeypatch):
+    """tools/results_table.py with a NAME repeated (docs/results.md, issue 14's seeds at the budget): per category
+    the mean ± sample std over the seeds holding it; the Average the mean of the category means, with a std (over
+    the per-seed Averages) only when every seed holds every category."""
+    import json
+
+    tool = _tool("results_table")
+    row = lambda v: {"5deg5cm": v, "10deg10cm": v, "mIoU": v, "R_err": v, "T_err": v, "pairs": 10}  # noqa: E731
+    files = {}
+    for name, cats in {"l0": {"laptop": 10.0}, "l1": {"laptop": 14.0}, "l2": {"laptop": 18.0},
+                       "d0": {"drawer": 2.0}, "b0": {"laptop": 1.0, "drawer": 3.0},
+                       "b1": {"laptop": 5.0, "drawer": 7.0}}.items():
+        files[name] = tmp_path / f"{name}.json"
+        files[name].write_text(json.dumps({"categories": {c: row(v) for c, v in cats.items()}}))
+    monkeypatch.setattr("sys.argv", ["results_table.py", f"Ours={files['l0']},{files['d0']}", f"Ours={files['l1']}",
+                                     f"Ours={files['l2']}", f"B={files['b0']}", f"B={files['b1']}"])
+    tool.main()
+    lines = capsys.readouterr().out.splitlines()
+    assert "| laptop | 5°5cm ↑ | 14.00 ± 4.00 | 3.00 ± 2.83 |" in lines      # stdev(10, 14, 18) = 4; (1, 5) 2.83
+    assert "| drawer | 5°5cm ↑ | 2.00 | 5.00 ± 2.83 |" in lines
+    # Ours: laptop has 3 seeds, drawer 1, so no std: (14 + 2) / 2; B: per-seed Averages 2 and 6
+    assert "| Average | 5°5cm ↑ | 8.00 | 4.00 ± 2.83 |" in lines

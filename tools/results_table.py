@@ -6,12 +6,18 @@ One column per NAME, a row per (category, metric) and the unweighted Average ove
 holds; a column of several files (comma-separated: one `contactart eval` per category) holds the union of their
 categories, each from one file only; `--paper` adds the paper's HOI4D columns (real data, its own test set: for
 reference only, not comparable number for number) and their Average over the paper's 4 categories.
+
+A NAME given more than once is one column over training seeds, one argument per seed (each may hold any of
+the categories): per category the mean ± sample std (n - 1) over the seeds holding it; the Average is the
+unweighted mean of the category means, with a std only when every category has the same number of seeds (then
+per seed, the Average over categories), as tools/tta_table.py does. A NAME given once prints as before.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -51,12 +57,42 @@ def named_results(ap: argparse.ArgumentParser, items: list[str]) -> list[tuple[s
     return out
 
 
+def _cell(mean: float, std: float | None) -> str:
+    return f"{mean:.2f}" if std is None else f"{mean:.2f} ± {std:.2f}"
+
+
+def seed_column(seeds: list[dict]) -> dict:
+    """One column over seeds: {"categories": {cat: {key: cell}}, "Average": {key: cell}} with each cell the
+    formatted mean (± sample std over the seeds holding the category, when more than one does)."""
+    cats: list[str] = []
+    for r in seeds:
+        cats += [c for c in r["categories"] if c not in cats]
+    per = {c: [r["categories"][c] for r in seeds if c in r["categories"]] for c in cats}
+    out: dict = {"categories": {}, "Average": {}}
+    for c, rows in per.items():
+        out["categories"][c] = {key: _cell(statistics.fmean(float(row[key]) for row in rows),
+                                           statistics.stdev(float(row[key]) for row in rows) if len(rows) > 1
+                                           else None) for key, _, _ in TABLE_METRICS}
+    counts = {len(rows) for rows in per.values()}
+    for key, _, _ in TABLE_METRICS:
+        if len(seeds) > 1 and counts == {len(seeds)}:   # every seed holds every category: std of the Averages
+            averages = [statistics.fmean(float(r["categories"][c][key]) for c in cats) for r in seeds]
+            out["Average"][key] = _cell(statistics.fmean(averages), statistics.stdev(averages))
+        else:
+            means = [statistics.fmean(float(row[key]) for row in rows) for rows in per.values()]
+            out["Average"][key] = _cell(statistics.fmean(means), None)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("results", nargs="+", metavar="NAME=RESULTS.json")
     ap.add_argument("--paper", action="store_true", help="add the paper's HOI4D columns (Tab 2)")
     args = ap.parse_args()
-    cols = named_results(ap, args.results)
+    grouped: dict[str, list[dict]] = {}
+    for name, r in named_results(ap, args.results):
+        grouped.setdefault(name, []).append(r)
+    cols = [(name, seed_column(seeds)) for name, seeds in grouped.items()]
     cats = []
     for _, r in cols:
         cats += [c for c in r["categories"] if c not in cats]
@@ -69,7 +105,7 @@ def main() -> None:
             row = []
             for _, r in cols:
                 v = r["Average"] if cat == "Average" else r["categories"].get(cat)
-                row.append(f"{v[key]:.2f}" if v else "-")
+                row.append(v[key] if v else "-")
             for p in paper:
                 v = PAPER_HOI4D[p].get(cat)
                 row.append(f"{v[i]:.2f}" if v else "-")
