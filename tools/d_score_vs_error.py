@@ -21,11 +21,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from contactart_data.conventions.slots import SEG_FIRST_PART  # noqa: E402
 from contactart_data.hand.rotations import axis_angle_to_matrix  # noqa: E402
 from contactart_data.model.checkpoint import load_checkpoint, load_discriminator, resolve_checkpoint  # noqa: E402
 from contactart_data.model.data import load_samples  # noqa: E402
-from contactart_data.model.estimator import differentiable_boxes, predicted_visible, slot_nocs  # noqa: E402
+from contactart_data.model.estimator import (  # noqa: E402
+    differentiable_boxes,
+    part_probabilities,
+    predicted_visible,
+    slot_nocs,
+)
 from contactart_data.model.evaluate import true_slot_mask  # noqa: E402
 from contactart_data.model.geometry import posed_boxes, rot6d_to_matrix, scale_translation  # noqa: E402
 from contactart_data.model.metrics import MIN_POINTS, rotation_error_deg  # noqa: E402
@@ -63,7 +67,7 @@ def main() -> None:
         # Which part of an estimate D keys on: the estimate with its rotation replaced by the truth (s and T
         # refitted with the true R, as the estimator would have fitted them), and the estimated R with the
         # true s and T.
-        prob = out["seg_logits"].softmax(-1)[..., SEG_FIRST_PART:].transpose(1, 2)
+        prob = part_probabilities(out)
         rot_true = b["part_rot"].to(prob)
         s_fit, t_fit = scale_translation(b["points"], slot_nocs(out["nocs"]), prob, rot_true)
         true_r = posed_boxes(canon, rot_true, s_fit, t_fit)

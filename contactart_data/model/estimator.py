@@ -174,6 +174,12 @@ def canonical_boxes(out: dict[str, torch.Tensor], mean_box: torch.Tensor, pose: 
     return torch.where(enough, box, mean)
 
 
+def part_probabilities(out: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(B, P, N): each point's predicted probability of each part slot, the softmax over all classes with the
+    background and hand columns dropped (so a point the network calls hand weighs little in every part's fit)."""
+    return out["seg_logits"].softmax(-1)[..., SEG_FIRST_PART:].transpose(1, 2)
+
+
 @torch.no_grad()
 def predict(net: PartPoseNet, points: torch.Tensor, mean_box: torch.Tensor, config: ModelConfig,
             out: dict[str, torch.Tensor] | None = None, generator: torch.Generator | None = None
@@ -185,7 +191,7 @@ def predict(net: PartPoseNet, points: torch.Tensor, mean_box: torch.Tensor, conf
         out = net(points.to(device))
     out = {k: v.cpu() for k, v in out.items()}
     points = points.cpu()
-    prob = out["seg_logits"].softmax(-1)[..., SEG_FIRST_PART:].transpose(1, 2)   # (B, P, N)
+    prob = part_probabilities(out)
     nocs = slot_nocs(out["nocs"])
     canon = canonical_boxes(out, mean_box, config.pose)
     if config.method == "contactart":
@@ -222,8 +228,8 @@ def count_parameters(net: nn.Module) -> int:
     return sum(p.numel() for p in net.parameters())
 
 
-__all__: list[Any] = ["PartPoseNet", "build_net", "canonical_boxes", "count_parameters", "pose_loss", "predict",
-                      "recover_poses"]
+__all__: list[Any] = ["PartPoseNet", "build_net", "canonical_boxes", "count_parameters", "part_probabilities",
+                      "pose_loss", "predict", "recover_poses"]
 
 
 def predicted_visible(out: dict[str, torch.Tensor], n_valid: torch.Tensor | None = None,
@@ -236,7 +242,7 @@ def differentiable_boxes(out: dict[str, torch.Tensor], points: torch.Tensor, mea
                          ) -> torch.Tensor:
     """(B, P, 8, 3) boxes from the network's outputs, differentiable in all of them: R from the 6D head, s and T
     from the plain probability-weighted fit, the category-mean NOCS box (what D judges in training and TTA)."""
-    prob = out["seg_logits"].softmax(-1)[..., SEG_FIRST_PART:].transpose(1, 2)
+    prob = part_probabilities(out)
     rot = rot6d_to_matrix(out["rot6d"])
     s, t = scale_translation(points, slot_nocs(out["nocs"]), prob, rot)
     canon = mean_box.to(points).expand(points.shape[0], -1, -1, -1)
