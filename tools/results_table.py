@@ -67,20 +67,17 @@ def seed_column(seeds: list[dict]) -> dict:
     cats: list[str] = []
     for r in seeds:
         cats += [c for c in r["categories"] if c not in cats]
-    per = {c: [r["categories"][c] for r in seeds if c in r["categories"]] for c in cats}
-    out: dict = {"categories": {}, "Average": {}}
-    for c, rows in per.items():
-        out["categories"][c] = {key: _cell(statistics.fmean(float(row[key]) for row in rows),
-                                           statistics.stdev(float(row[key]) for row in rows) if len(rows) > 1
-                                           else None) for key, _, _ in TABLE_METRICS}
-    counts = {len(rows) for rows in per.values()}
+    vals = {c: {key: [float(r["categories"][c][key]) for r in seeds if c in r["categories"]]
+                for key, _, _ in TABLE_METRICS} for c in cats}
+    out: dict = {"categories": {c: {key: _cell(statistics.fmean(xs), statistics.stdev(xs) if len(xs) > 1 else None)
+                                    for key, xs in per.items()} for c, per in vals.items()}, "Average": {}}
+    every = len(seeds) > 1 and all(c in r["categories"] for r in seeds for c in cats)
     for key, _, _ in TABLE_METRICS:
-        if len(seeds) > 1 and counts == {len(seeds)}:   # every seed holds every category: std of the Averages
-            averages = [statistics.fmean(float(r["categories"][c][key]) for c in cats) for r in seeds]
+        if every:       # per seed, the Average over categories; then mean ± std over seeds
+            averages = [statistics.fmean(vals[c][key][i] for c in cats) for i in range(len(seeds))]
             out["Average"][key] = _cell(statistics.fmean(averages), statistics.stdev(averages))
         else:
-            means = [statistics.fmean(float(row[key]) for row in rows) for rows in per.values()]
-            out["Average"][key] = _cell(statistics.fmean(means), None)
+            out["Average"][key] = _cell(statistics.fmean(statistics.fmean(vals[c][key]) for c in cats), None)
     return out
 
 
