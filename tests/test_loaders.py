@@ -360,6 +360,25 @@ def test_errors_from_the_index_subprocess(store):
     assert len(lines) == 2 and "contactart label-contacts" in lines[0] and "unknown version 'nope'" in lines[1], out
 
 
+def test_index_subprocess_skips_the_interpreters_finalisation(store):
+    # The index child used to die now and then after writing its whole result: SIGABRT (at times SIGBUS or
+    # SIGSEGV) from icechunk's tokio threads while Py_Finalize tore the interpreter down (2-5% of children on a
+    # small store, 2026-12-25; one `make test` failure, in loader_bench). Too rare to catch by repetition in
+    # seconds, so this checks the cure: the child leaves by os._exit once its result is flushed, so nothing of
+    # the finalisation runs (an atexit hook of its own never fires) and the result is still whole.
+    import pickle
+    from functools import partial
+
+    from contactart_data.loaders.index import set_name
+
+    args = (str(store), None, partial(set_name, "stereo", POINTS, 0.005), True)
+    code = ("import atexit, sys; atexit.register(lambda: sys.stderr.write('finalised')); "
+            "from contactart_data.loaders.index import _child_main; _child_main()")
+    proc = subprocess.run([sys.executable, "-c", code], input=pickle.dumps(args), capture_output=True, timeout=120)
+    assert proc.returncode == 0 and b"finalised" not in proc.stderr, (proc.returncode, proc.stderr[-500:])
+    index = pickle.loads(proc.stdout)
+    assert len(index.episodes) == len(PointCloudDataset(store, split="all", points=POINTS).index.episodes) > 0
+
 def test_sequence_dataset_applies_its_transform_to_the_whole_window(store):
     window = (-2, 0, 2)
     plain = SequenceDataset(store, split="all", points=POINTS, window=window)

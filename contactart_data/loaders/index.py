@@ -263,23 +263,42 @@ def _child_main() -> None:
     except ContactArtError as exc:  # errors travel back as values: one line for the user
         out = ContactArtError(str(exc))
     sys.stdout.buffer.write(pickle.dumps(out))
+    sys.stdout.buffer.flush()
+    # Leave without the interpreter's finalisation: icechunk's shared tokio runtime keeps worker threads alive,
+    # and one that wakes while Py_Finalize tears the interpreter down aborts the process (SIGABRT, now and then
+    # SIGBUS or SIGSEGV, with a complete result already written). Measured 2026-12-25 on the small test store:
+    # 10 of ~200 children died so after returning (a `make test` failure, loader_bench's index); with this exit,
+    # 0 of 200. Nothing is left to clean up here: the child only read, and its one output is flushed above.
+    os._exit(0)
 
 
 def build_index_safely(path: str, version: str | None, set_name_of: Any, need_labels: bool = True) -> StoreIndex:
     """`build_index` in a fresh Python subprocess unless this process already runs icechunk, so that forked
     workers stay safe. A plain subprocess, not multiprocessing's spawn, so scripts need no __main__ guard."""
+    args = (str(path), version, set_name_of, need_labels)
+    if icechunk_runtime_live() or os.environ.get("CONTACTART_INDEX_INPROCESS") == "1":
+        return build_index(*args)
+    return _build_index_in_subprocess(args)
+
+
+def _build_index_in_subprocess(args: tuple) -> StoreIndex:
+    """`build_index(*args)` in a fresh `python -c` (`_child_main`), its result or ContactArtError unpickled."""
     import pickle
     import subprocess
     import sys
 
-    args = (str(path), version, set_name_of, need_labels)
-    if icechunk_runtime_live() or os.environ.get("CONTACTART_INDEX_INPROCESS") == "1":
-        return build_index(*args)
+    path = args[0]
     proc = subprocess.run([sys.executable, "-c", "from contactart_data.loaders.index import _child_main; _child_main()"],
                           input=pickle.dumps(args), capture_output=True, check=False)
     if proc.returncode != 0:
         tail = proc.stderr.decode(errors="replace").strip().splitlines()
-        raise ContactArtError(f"reading the index of {path} failed: {tail[-1] if tail else proc.returncode}")
+        if proc.returncode < 0:
+            import signal
+
+            why = f"its process died of {signal.Signals(-proc.returncode).name}"
+        else:
+            why = f"exit code {proc.returncode}"
+        raise ContactArtError(f"reading the index of {path} failed: {tail[-1] if tail else why}")
     out = pickle.loads(proc.stdout)
     if isinstance(out, ContactArtError):
         raise out
