@@ -379,6 +379,7 @@ def test_index_subprocess_skips_the_interpreters_finalisation(store):
     index = pickle.loads(proc.stdout)
     assert len(index.episodes) == len(PointCloudDataset(store, split="all", points=POINTS).index.episodes) > 0
 
+
 def test_sequence_dataset_applies_its_transform_to_the_whole_window(store):
     window = (-2, 0, 2)
     plain = SequenceDataset(store, split="all", points=POINTS, window=window)

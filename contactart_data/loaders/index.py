@@ -275,19 +275,13 @@ def _child_main() -> None:
 def build_index_safely(path: str, version: str | None, set_name_of: Any, need_labels: bool = True) -> StoreIndex:
     """`build_index` in a fresh Python subprocess unless this process already runs icechunk, so that forked
     workers stay safe. A plain subprocess, not multiprocessing's spawn, so scripts need no __main__ guard."""
-    args = (str(path), version, set_name_of, need_labels)
-    if icechunk_runtime_live() or os.environ.get("CONTACTART_INDEX_INPROCESS") == "1":
-        return build_index(*args)
-    return _build_index_in_subprocess(args)
-
-
-def _build_index_in_subprocess(args: tuple) -> StoreIndex:
-    """`build_index(*args)` in a fresh `python -c` (`_child_main`), its result or ContactArtError unpickled."""
     import pickle
     import subprocess
     import sys
 
-    path = args[0]
+    args = (str(path), version, set_name_of, need_labels)
+    if icechunk_runtime_live() or os.environ.get("CONTACTART_INDEX_INPROCESS") == "1":
+        return build_index(*args)
     proc = subprocess.run([sys.executable, "-c", "from contactart_data.loaders.index import _child_main; _child_main()"],
                           input=pickle.dumps(args), capture_output=True, check=False)
     if proc.returncode != 0:
